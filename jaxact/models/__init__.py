@@ -1,0 +1,1 @@
+"""Pure-functional Flax ACT and BC, the policy interface, training and checkpoints."""
