@@ -1,0 +1,13 @@
+"""Test-session setup shared by every test module.
+
+Two CPU host devices, so data-parallel training can be tested against the single-device step on a laptop/CI CPU.
+XLA reads this flag when the first backend initialises, which happens after this file is imported (pytest
+imports conftest.py before any test module touches a device). Single-device code is unaffected: arrays still
+land on device 0 unless sharded explicitly.
+"""
+
+import os
+
+_FLAG = "--xla_force_host_platform_device_count=2"
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
