@@ -1,0 +1,301 @@
+"""ResNet-18 (NHWC, frozen BN) against a float64 numpy reference, and torch-free torchvision weight loading."""
+
+import io
+import pickle
+import struct
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxact.models import resnet
+from jaxact.models.tensor_files import (
+    TensorFileError,
+    read_safetensors,
+    read_torch_state_dict,
+    write_safetensors,
+)
+
+# ---------------------------------------------------------------- a writer of torch.save's zip format (no torch)
+
+_STORAGE_NAMES = {
+    np.dtype("float32"): "FloatStorage",
+    np.dtype("float64"): "DoubleStorage",
+    np.dtype("float16"): "HalfStorage",
+    np.dtype("int64"): "LongStorage",
+    np.dtype("int32"): "IntStorage",
+    np.dtype("uint8"): "ByteStorage",
+    np.dtype("bool"): "BoolStorage",
+}
+
+
+def _unicode(text: str) -> bytes:
+    raw = text.encode("utf-8")
+    return b"X" + struct.pack("<I", len(raw)) + raw
+
+
+def _int(value: int) -> bytes:
+    return b"J" + struct.pack("<i", value)
+
+
+def _int_tuple(values) -> bytes:
+    return b")" if not values else b"(" + b"".join(_int(v) for v in values) + b"t"
+
+
+_ORDERED_DICT = b"ccollections\nOrderedDict\n)R"
+
+
+def write_torch_pth(path, tensors, views=None, archive_name="archive", extra_pickle=b""):
+    """Write ``{name: array}`` as torch.save(OrderedDict) does: a stored zip with data.pkl + data/<key> storages.
+
+    ``views`` maps extra names to ``(storage_name, offset, size, stride)``: tensors that share another tensor's
+    storage (torch writes such views against the one storage). ``extra_pickle`` is spliced into the dict items.
+    """
+    storages = {}
+    items = []
+    for index, (name, array) in enumerate(tensors.items()):
+        array = np.array(array, order="C")
+        key = str(index)
+        storages[name] = (key, array)
+        stride = tuple(s // array.itemsize for s in array.strides)
+        items.append((name, name, 0, array.shape, stride))
+    for name, (storage_name, offset, size, stride) in (views or {}).items():
+        items.append((name, storage_name, offset, size, stride))
+    body = bytearray(b"\x80\x02" + _ORDERED_DICT + b"(")
+    for name, storage_name, offset, size, stride in items:
+        key, array = storages[storage_name]
+        body += _unicode(name)
+        body += b"ctorch._utils\n_rebuild_tensor_v2\n("
+        body += b"(" + _unicode("storage") + f"ctorch\n{_STORAGE_NAMES[array.dtype]}\n".encode()
+        body += _unicode(key) + _unicode("cpu") + _int(array.size) + b"tQ"
+        body += _int(offset) + _int_tuple(size) + _int_tuple(stride) + b"\x89" + _ORDERED_DICT + b"tR"
+    body += extra_pickle + b"u"
+    # torch's state_dict carries a `_metadata` attribute restored through BUILD.
+    body += b"}" + _unicode("_metadata") + _ORDERED_DICT + b"(" + _unicode("") + b"}" + _unicode("version") + _int(1)
+    body += b"s" + b"u" + b"s" + b"b."  # SETITEM version, SETITEMS "", SETITEM _metadata, BUILD, STOP
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as archive:
+        archive.writestr(f"{archive_name}/data.pkl", bytes(body))
+        archive.writestr(f"{archive_name}/byteorder", "little")
+        for key, array in storages.values():
+            archive.writestr(f"{archive_name}/data/{key}", array.astype(array.dtype.newbyteorder("<")).tobytes())
+        archive.writestr(f"{archive_name}/version", "3\n")
+        archive.writestr(f"{archive_name}/.data/serialization_id", "0123456789")
+
+
+def _torchvision_state_dict(seed=0):
+    """A random state dict with every tensor torchvision's resnet18 has, in its layouts (incl. fc, counters)."""
+    rng = np.random.default_rng(seed)
+    variables = jax.eval_shape(resnet.init_resnet18, jax.random.key(0))
+    template = resnet.flax_to_torchvision(
+        jax.tree.map(lambda s: np.zeros(s.shape, np.float32), variables)
+    )
+    state_dict = {}
+    for name, value in template.items():
+        if name.endswith("running_var"):
+            state_dict[name] = rng.uniform(0.5, 2.0, value.shape).astype(np.float32)
+        elif name.endswith("weight") and value.ndim == 4:
+            fan_in = np.prod(value.shape[1:])
+            state_dict[name] = (rng.standard_normal(value.shape) * np.sqrt(2.0 / fan_in)).astype(np.float32)
+        else:
+            state_dict[name] = (rng.standard_normal(value.shape) * 0.1 + (name.endswith(".weight"))).astype(np.float32)
+        if name.endswith("running_var"):
+            state_dict[name.replace("running_var", "num_batches_tracked")] = np.array(7, np.int64)
+    state_dict["fc.weight"] = rng.standard_normal((1000, 512)).astype(np.float32)
+    state_dict["fc.bias"] = np.zeros(1000, np.float32)
+    return state_dict
+
+
+# ------------------------------------------------------------------------------- numpy float64 reference
+
+
+def _np_conv(x, weight_oihw, stride, pad):
+    x = np.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    kh, kw = weight_oihw.shape[2:]
+    windows = np.lib.stride_tricks.sliding_window_view(x, (kh, kw), axis=(1, 2))[:, ::stride, ::stride]
+    return np.einsum("nhwcij,ocij->nhwo", windows, weight_oihw.astype(np.float64))
+
+
+def _np_bn(x, sd, name):
+    scale = sd[f"{name}.weight"] / np.sqrt(sd[f"{name}.running_var"].astype(np.float64) + 1e-5)
+    return x * scale + (sd[f"{name}.bias"] - sd[f"{name}.running_mean"] * scale)
+
+
+def _np_maxpool(x):
+    x = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-np.inf)
+    return np.lib.stride_tricks.sliding_window_view(x, (3, 3), axis=(1, 2))[:, ::2, ::2].max(axis=(-1, -2))
+
+
+def _np_resnet18(x, sd):
+    relu = lambda v: np.maximum(v, 0.0)
+    x = relu(_np_bn(_np_conv(x.astype(np.float64), sd["conv1.weight"], 2, 3), sd, "bn1"))
+    x = _np_maxpool(x)
+    for stage, _, stride in resnet.RESNET18_STAGES:
+        for index in range(2):
+            p = f"{stage}.{index}"
+            s = stride if index == 0 else 1
+            y = relu(_np_bn(_np_conv(x, sd[f"{p}.conv1.weight"], s, 1), sd, f"{p}.bn1"))
+            y = _np_bn(_np_conv(y, sd[f"{p}.conv2.weight"], 1, 1), sd, f"{p}.bn2")
+            if f"{p}.downsample.0.weight" in sd:
+                x = _np_bn(_np_conv(x, sd[f"{p}.downsample.0.weight"], s, 0), sd, f"{p}.downsample.1")
+            x = relu(x + y)
+    return x
+
+
+# ----------------------------------------------------------------------------------------------- tests
+
+
+def test_parameter_count_and_feature_shapes():
+    shapes = jax.eval_shape(lambda key: resnet.init_resnet18(key, (480, 640)), jax.random.key(0))
+    assert sum(int(np.prod(s.shape)) for s in jax.tree.leaves(shapes["params"])) == 11_166_912
+    assert sum(int(np.prod(s.shape)) for s in jax.tree.leaves(shapes[resnet.CONSTANTS])) == 4 * 4_800
+    out = jax.eval_shape(lambda v, x: resnet.ResNet18().apply(v, x), shapes, jnp.zeros((2, 480, 640, 3)))
+    assert out.shape == (2, 15, 20, 512)
+    assert resnet.feature_map_size(480, 640) == (15, 20)
+    assert resnet.feature_map_size(96, 96) == (3, 3)
+    assert resnet.feature_map_size(50, 70) == out_shape_of(50, 70)
+
+
+def out_shape_of(h, w):
+    shapes = jax.eval_shape(resnet.init_resnet18, jax.random.key(0))
+    return jax.eval_shape(lambda v, x: resnet.ResNet18().apply(v, x), shapes, jnp.zeros((1, h, w, 3))).shape[1:3]
+
+
+def test_forward_matches_float64_reference_with_odd_sizes():
+    state_dict = _torchvision_state_dict()
+    variables = resnet.torchvision_to_flax(state_dict)
+    images = np.random.default_rng(1).standard_normal((2, 37, 50, 3)).astype(np.float32)
+    with jax.default_matmul_precision("highest"):
+        got = np.asarray(jax.jit(resnet.ResNet18().apply)(variables, images))
+    want = _np_resnet18(images, state_dict)
+    assert got.shape == want.shape == (2, 2, 2, 512)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
+
+
+def test_bfloat16_compute_keeps_float32_params_and_stays_close():
+    variables = resnet.torchvision_to_flax(_torchvision_state_dict())
+    images = np.random.default_rng(2).standard_normal((1, 64, 64, 3)).astype(np.float32)
+    full = resnet.ResNet18().apply(variables, images)
+    half = resnet.ResNet18(dtype=jnp.bfloat16).apply(variables, images)
+    assert half.dtype == jnp.bfloat16
+    init = resnet.ResNet18(dtype=jnp.bfloat16).init(jax.random.key(0), images)
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(init))
+    rel = np.linalg.norm(np.asarray(half, np.float32) - full) / np.linalg.norm(full)
+    assert rel < 0.05
+
+
+def test_frozen_bn_stats_are_constants_not_params():
+    variables = resnet.init_resnet18(jax.random.key(0), (32, 32))
+    assert set(variables) == {"params", resnet.CONSTANTS}
+    assert set(variables[resnet.CONSTANTS]["bn1"]) == {"weight", "bias", "running_mean", "running_var"}
+    assert "bn1" not in variables["params"]
+    # Gradients flow only to the conv kernels; the BN constants are an input, not a trainable leaf.
+    x = jnp.ones((1, 32, 32, 3))
+    grads = jax.grad(lambda p: resnet.ResNet18().apply({"params": p, "constants": variables["constants"]}, x).sum())(
+        variables["params"]
+    )
+    assert jax.tree.structure(grads) == jax.tree.structure(variables["params"])
+
+
+def test_load_torchvision_pth_and_safetensors(tmp_path):
+    state_dict = _torchvision_state_dict(seed=3)
+    pth = tmp_path / "resnet18-test.pth"
+    write_torch_pth(pth, state_dict)
+    st = tmp_path / "resnet18-test.safetensors"
+    write_safetensors(st, {k: v for k, v in state_dict.items() if not k.endswith("num_batches_tracked")})
+    from_pth = resnet.load_torchvision_resnet18(pth)
+    from_st = resnet.load_torchvision_resnet18(st)
+    want = resnet.torchvision_to_flax(state_dict)
+    for got in (from_pth, from_st):
+        assert jax.tree.structure(got) == jax.tree.structure(want)
+        jax.tree.map(np.testing.assert_array_equal, got, want)
+    # conv1: torch (O, I, kh, kw) -> Flax (kh, kw, I, O)
+    np.testing.assert_array_equal(from_pth["params"]["conv1"]["kernel"][2, 5, 1, 7],
+                                  state_dict["conv1.weight"][7, 1, 2, 5])
+    np.testing.assert_array_equal(resnet.flax_to_torchvision(from_pth)["layer3.0.downsample.0.weight"],
+                                  state_dict["layer3.0.downsample.0.weight"])
+
+
+def test_pth_reader_rebuilds_views_offsets_and_dtypes(tmp_path):
+    base = np.arange(24, dtype=np.float32)
+    path = tmp_path / "views.pth"
+    write_torch_pth(
+        path,
+        {"base": base, "ints": np.array([[1, -2], [3, 4]], np.int64), "mask": np.array([True, False]),
+         "half": np.array([0.5, -1.25], np.float16), "scalar": np.array(3.5, np.float64)},
+        views={"transposed": ("base", 2, (3, 4), (1, 3)), "row": ("base", 5, (4,), (2,))},
+        archive_name="resnet18-f37072fd",
+    )
+    tensors = read_torch_state_dict(path)
+    np.testing.assert_array_equal(tensors["transposed"], base[2:14].reshape(4, 3).T)
+    np.testing.assert_array_equal(tensors["row"], base[5:13:2])
+    assert tensors["ints"].dtype == np.int64 and tensors["ints"][0, 1] == -2
+    assert tensors["mask"].tolist() == [True, False]
+    assert tensors["half"].dtype == np.float16 and tensors["scalar"].shape == ()
+    assert tensors["transposed"].flags.c_contiguous
+
+
+def test_pth_reader_refuses_code_and_legacy_files(tmp_path):
+    evil = tmp_path / "evil.pth"
+    write_torch_pth(evil, {"w": np.ones(2, np.float32)},
+                    extra_pickle=_unicode("x") + b"cos\nsystem\n(" + _unicode("echo hacked") + b"tR")
+    with pytest.raises(TensorFileError, match=r"evil\.pth.*os\.system"):
+        read_torch_state_dict(evil)
+    legacy = tmp_path / "legacy.pth"
+    legacy.write_bytes(pickle.dumps({"w": [1.0, 2.0]}, protocol=2))
+    with pytest.raises(TensorFileError, match=r"legacy\.pth.*not a zip-format"):
+        read_torch_state_dict(legacy)
+    broken = tmp_path / "broken.pth"
+    with zipfile.ZipFile(broken, "w") as archive:
+        archive.writestr("archive/version", "3\n")
+    with pytest.raises(TensorFileError, match="data.pkl"):
+        read_torch_state_dict(broken)
+    with pytest.raises(TensorFileError, match="no such"):
+        resnet.load_torchvision_resnet18(tmp_path / "missing.pth")
+    with pytest.raises(TensorFileError, match="suffix"):
+        resnet.load_torchvision_resnet18(tmp_path / "weights.npz")
+
+
+def test_missing_extra_or_misshapen_tensors_are_named(tmp_path):
+    state_dict = _torchvision_state_dict()
+    incomplete = dict(state_dict)
+    del incomplete["layer2.0.downsample.1.running_var"]
+    with pytest.raises(ValueError, match=r"layer2\.0\.downsample\.1\.running_var"):
+        resnet.torchvision_to_flax(incomplete, source="mine.pth")
+    wrong = dict(state_dict)
+    wrong["layer1.0.conv1.weight"] = np.zeros((64, 64, 1, 3), np.float32)
+    with pytest.raises(ValueError, match=r"mine\.pth: layer1\.0\.conv1\.weight has shape \(64, 64, 1, 3\)"):
+        resnet.torchvision_to_flax(wrong, source="mine.pth")
+    extra = dict(state_dict, **{"layer5.0.conv1.weight": np.zeros(1, np.float32)})
+    with pytest.raises(ValueError, match="layer5"):
+        resnet.torchvision_to_flax(extra)
+    prefixed = {f"model.backbone.{k}": v for k, v in state_dict.items()}
+    got = resnet.torchvision_to_flax(prefixed, prefix="model.backbone.")
+    np.testing.assert_array_equal(got["params"]["layer4_1"]["conv2"]["kernel"],
+                                  state_dict["layer4.1.conv2.weight"].transpose(2, 3, 1, 0))
+
+
+def test_safetensors_round_trip_and_malformed_header(tmp_path):
+    tensors = {"b": np.arange(6, dtype=np.int64).reshape(2, 3), "a": np.linspace(0, 1, 5, dtype=np.float32),
+               "flag": np.array([True, False, True]), "empty": np.zeros((0, 4), np.float32),
+               "scalar": np.array(2.5, np.float64)}
+    path = tmp_path / "t.safetensors"
+    write_safetensors(path, tensors, metadata={"format": "pt"})
+    raw = path.read_bytes()
+    (header_len,) = struct.unpack("<Q", raw[:8])
+    assert header_len % 8 == 0 and raw[8:9] == b"{"
+    back = read_safetensors(path)
+    assert set(back) == set(tensors)
+    for key in tensors:
+        assert back[key].dtype == tensors[key].dtype and back[key].shape == tensors[key].shape
+        np.testing.assert_array_equal(back[key], tensors[key])
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(struct.pack("<Q", 1000) + b"{}")
+    with pytest.raises(TensorFileError, match=r"bad\.safetensors.*header length"):
+        read_safetensors(bad)
+    short = tmp_path / "short.safetensors"
+    header = b'{"w":{"dtype":"F32","shape":[4],"data_offsets":[0,16]}}'
+    short.write_bytes(struct.pack("<Q", len(header)) + header + b"\0" * 8)
+    with pytest.raises(TensorFileError, match=r"'w' data_offsets"):
+        read_safetensors(short)
