@@ -1,0 +1,623 @@
+"""Batched RGB rendering of MuJoCo primitive geoms by ray casting, in pure JAX (no OpenGL).
+
+One primary ray per pixel centre is intersected analytically with every drawn geom (plane, sphere, capsule,
+ellipsoid, cylinder, box); the nearest hit is shaded with ambient + Lambert diffuse + Blinn-Phong specular
+light from directional or point lights, with optional hard shadows (one shadow ray per pixel per light).
+Everything is elementwise float32 arithmetic (no matmuls, so no TF32 on GPU), so a camera render is one
+fused (pixels x geoms) intersection per geom type followed by per-pixel shading; ``jax.vmap`` batches it
+over worlds.
+
+Conventions are MuJoCo's: a camera looks along -z of its frame with +y up (``cam_xmat`` columns are the
+camera axes in world coordinates), ``fovy_deg`` is the vertical field of view (``mj_model.cam_fovy``),
+pixels are square, and pixel (0, 0) is the top-left corner as in ``mujoco.Renderer`` output.
+
+What "identical pixels on CPU and GPU" means here: the image is a deterministic function of float32 inputs
+and the final colour is quantised with ``floor(255 * clip(c, 0, 1) + 0.5)``. XLA backends may contract
+multiply-adds differently (FMA) and so differ in the last float bit; a pixel then changes only where a value
+sits within ~1e-6 of a quantisation step (one level of one channel), of a silhouette edge, a checker edge
+or a depth tie between two geoms. ``tests/sim/test_render.py`` checks a committed golden image made on CPU
+exactly (same backend) and, on other backends, bounds those rare differences.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
+SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+ELLIPSOID = int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)
+CYLINDER = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
+SUPPORTED_GEOM_TYPES = (PLANE, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX)
+_TYPE_NAMES = {PLANE: "plane", SPHERE: "sphere", CAPSULE: "capsule", ELLIPSOID: "ellipsoid",
+               CYLINDER: "cylinder", BOX: "box"}
+# MuJoCo's default mjvOption.geomgroup shows geom groups 0, 1 and 2.
+DEFAULT_VISIBLE_GROUPS = (0, 1, 2)
+
+_TINY = 1e-12  # guards divisions by ray direction components
+_SHADOW_BIAS_M = 1e-4  # shadow rays start this far off the surface, along its normal
+
+
+class RenderError(ValueError):
+    """A model or argument the renderer cannot draw; the message names the geom, camera or field."""
+
+
+# ----------------------------------------------------------------------------------------------- lights
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Light:
+    """Lights of one world (add a leading axis to every field and ``vmap`` for per-world lighting).
+
+    direction: (L, 3) direction the light travels, for directional lights (need not be unit length).
+    position: (L, 3) world position, for point lights.
+    is_point: (L,) bool, True for a point light (uses ``position``), False for directional (``direction``).
+    diffuse: (L, 3) diffuse RGB intensity; specular: (L, 3) specular RGB intensity.
+    cast_shadow: (L,) bool, whether the light casts shadows (when rendering with ``shadows=True``).
+    ambient: (3,) ambient RGB intensity, applied once.
+    headlight_diffuse, headlight_specular: (3,) a directional light travelling along each camera's view
+    direction, as MuJoCo's headlight (never shadowed: it shines from the eye).
+    """
+
+    direction: jax.Array
+    position: jax.Array
+    is_point: jax.Array
+    diffuse: jax.Array
+    specular: jax.Array
+    cast_shadow: jax.Array
+    ambient: jax.Array
+    headlight_diffuse: jax.Array
+    headlight_specular: jax.Array
+
+    @property
+    def num_lights(self) -> int:
+        return int(np.shape(self.diffuse)[-2])
+
+    @staticmethod
+    def directional(direction: Sequence[float] = (0.3, 0.2, -1.0), *, diffuse: Sequence[float] = (0.7, 0.7, 0.7),
+                    specular: Sequence[float] = (0.3, 0.3, 0.3), ambient: Sequence[float] = (0.3, 0.3, 0.3),
+                    cast_shadow: bool = True, headlight_diffuse: Sequence[float] = (0.0, 0.0, 0.0),
+                    headlight_specular: Sequence[float] = (0.0, 0.0, 0.0)) -> Light:
+        """One directional light travelling along ``direction`` (world frame), plus an optional headlight."""
+        direction = np.asarray(direction, np.float32).reshape(3)
+        if not np.linalg.norm(direction) > 0:
+            raise RenderError(f"Light.directional: direction must be a non-zero 3-vector, got {direction.tolist()}")
+        return Light(direction=jnp.asarray(direction[None]), position=jnp.zeros((1, 3), jnp.float32),
+                     is_point=jnp.zeros((1,), bool), diffuse=jnp.asarray([diffuse], jnp.float32),
+                     specular=jnp.asarray([specular], jnp.float32), cast_shadow=jnp.asarray([cast_shadow]),
+                     ambient=jnp.asarray(ambient, jnp.float32),
+                     headlight_diffuse=jnp.asarray(headlight_diffuse, jnp.float32),
+                     headlight_specular=jnp.asarray(headlight_specular, jnp.float32))
+
+    @staticmethod
+    def point(position: Sequence[float], *, diffuse: Sequence[float] = (0.7, 0.7, 0.7),
+              specular: Sequence[float] = (0.3, 0.3, 0.3), ambient: Sequence[float] = (0.3, 0.3, 0.3),
+              cast_shadow: bool = True, headlight_diffuse: Sequence[float] = (0.0, 0.0, 0.0),
+              headlight_specular: Sequence[float] = (0.0, 0.0, 0.0)) -> Light:
+        """One point light at ``position`` (world frame), no distance attenuation, plus an optional headlight."""
+        return Light(direction=jnp.asarray([[0.0, 0.0, -1.0]], jnp.float32),
+                     position=jnp.asarray([position], jnp.float32), is_point=jnp.ones((1,), bool),
+                     diffuse=jnp.asarray([diffuse], jnp.float32), specular=jnp.asarray([specular], jnp.float32),
+                     cast_shadow=jnp.asarray([cast_shadow]), ambient=jnp.asarray(ambient, jnp.float32),
+                     headlight_diffuse=jnp.asarray(headlight_diffuse, jnp.float32),
+                     headlight_specular=jnp.asarray(headlight_specular, jnp.float32))
+
+    @staticmethod
+    def from_model(mj_model: mujoco.MjModel, *, light_dir=None, light_pos=None, light_diffuse=None,
+                   light_specular=None, light_ambient=None) -> Light:
+        """The model's active lights, in world coordinates at the model's default pose.
+
+        Directional lights stay directional; spot and point lights become point lights (no cone, no
+        attenuation). Ambient is the headlight's ambient plus every active light's; the headlight
+        (``visual/headlight``, when active) shines along each camera's view direction. A model without
+        active lights gets ``Light.directional()`` (plus its headlight).
+
+        The keyword arrays (nlight, 3), e.g. a world's randomised ``mjx.Model`` fields, replace the model's
+        values (they may be traced: this is jit/vmap-able); ``light_dir``/``light_pos`` overrides are only
+        allowed for lights on the world body (their model frame is the world frame).
+        """
+        head = mj_model.vis.headlight
+        head_on = float(bool(head.active))
+        head_diffuse = np.asarray(head.diffuse, np.float32) * head_on
+        head_specular = np.asarray(head.specular, np.float32) * head_on
+        active = np.asarray([i for i in range(mj_model.nlight) if mj_model.light_active[i]], np.int64)
+        if active.size == 0:
+            return Light.directional(headlight_diffuse=head_diffuse, headlight_specular=head_specular)
+        data = mujoco.MjData(mj_model)
+        mujoco.mj_forward(mj_model, data)
+
+        def field(name, override, default):
+            if override is None:
+                return jnp.asarray(default[active], jnp.float32)
+            override = jnp.asarray(override, jnp.float32)
+            if override.shape != (mj_model.nlight, 3):
+                raise RenderError(f"Light.from_model: {name} has shape {override.shape}; expected "
+                                  f"({mj_model.nlight}, 3), one row per model light")
+            return override[active]
+
+        for name, override in (("light_dir", light_dir), ("light_pos", light_pos)):
+            moving = [int(i) for i in active if int(mj_model.light_bodyid[i]) != 0]
+            if override is not None and moving:
+                raise RenderError(f"Light.from_model: {name} override given but lights {moving} sit on moving "
+                                  f"bodies; only world-body lights can take model-frame overrides")
+        ambient = field("light_ambient", light_ambient, mj_model.light_ambient).sum(0) + head.ambient * head_on
+        directional = int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+        return Light(direction=field("light_dir", light_dir, data.light_xdir),
+                     position=field("light_pos", light_pos, data.light_xpos),
+                     is_point=jnp.asarray(mj_model.light_type[active] != directional),
+                     diffuse=field("light_diffuse", light_diffuse, mj_model.light_diffuse),
+                     specular=field("light_specular", light_specular, mj_model.light_specular),
+                     cast_shadow=jnp.asarray(mj_model.light_castshadow[active].astype(bool)),
+                     ambient=ambient.astype(jnp.float32), headlight_diffuse=jnp.asarray(head_diffuse),
+                     headlight_specular=jnp.asarray(head_specular))
+
+
+# ----------------------------------------------------------------------------------------------- scene
+
+
+def _default_rgba(mj_model: mujoco.MjModel, geom_id: int) -> np.ndarray:
+    """MuJoCo's rule: a geom with a material and the default rgba (0.5 0.5 0.5 1) takes the material's."""
+    rgba = np.asarray(mj_model.geom_rgba[geom_id], np.float32)
+    matid = int(mj_model.geom_matid[geom_id])
+    if matid >= 0 and np.array_equal(rgba, np.float32([0.5, 0.5, 0.5, 1.0])):
+        rgba = np.asarray(mj_model.mat_rgba[matid], np.float32)
+    return rgba
+
+
+def _rgb_texture_id(mj_model: mujoco.MjModel, matid: int) -> int:
+    if matid < 0:
+        return -1
+    texid = np.asarray(mj_model.mat_texid[matid]).reshape(-1)
+    role = int(mujoco.mjtTextureRole.mjTEXROLE_RGB)
+    tex = int(texid[role]) if texid.size > role else int(texid[0])
+    if tex < 0 or int(mj_model.tex_type[tex]) != int(mujoco.mjtTexture.mjTEXTURE_2D):
+        return -1  # cube and skybox textures are not drawn
+    return tex
+
+
+@jax.tree_util.register_pytree_node_class
+class RenderScene:
+    """The drawn geoms of a model, grouped by type (static structure) with their per-geom constants.
+
+    Array fields (D = number of drawn geoms, in ``geom_ids`` order):
+      size (D, 3) MuJoCo geom_size; rgba (D, 4) base colour; specular (D,), shininess (D,) (MuJoCo's 0-1),
+      emission (D,); tex_adr/tex_width/tex_height (D,) int32 into ``texture`` (flat (N, 3) float32 RGB in
+      [0, 1]; tex_adr -1: untextured), tex_repeat (D, 2), tex_uniform (D,) bool; background (3,).
+    Static fields: geom_ids (model geom ids drawn), groups ((geom type, start, stop), ...), ngeom (model
+    geom count), camera_names, znear_m (primary rays start this far from the camera), textured.
+    """
+
+    def __init__(self, *, size, rgba, specular, shininess, emission, tex_adr, tex_width, tex_height, tex_repeat,
+                 tex_uniform, texture, background, geom_ids, groups, ngeom, camera_names, znear_m, textured):
+        self.size, self.rgba, self.specular, self.shininess, self.emission = size, rgba, specular, shininess, emission
+        self.tex_adr, self.tex_width, self.tex_height = tex_adr, tex_width, tex_height
+        self.tex_repeat, self.tex_uniform, self.texture, self.background = tex_repeat, tex_uniform, texture, background
+        self.geom_ids: tuple[int, ...] = tuple(geom_ids)
+        self.groups: tuple[tuple[int, int, int], ...] = tuple(groups)
+        self.ngeom, self.camera_names, self.znear_m, self.textured = ngeom, tuple(camera_names), znear_m, textured
+
+    _ARRAY_FIELDS = ("size", "rgba", "specular", "shininess", "emission", "tex_adr", "tex_width", "tex_height",
+                     "tex_repeat", "tex_uniform", "texture", "background")
+
+    def tree_flatten(self):
+        aux = (self.geom_ids, self.groups, self.ngeom, self.camera_names, self.znear_m, self.textured)
+        return tuple(getattr(self, f) for f in self._ARRAY_FIELDS), aux
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        geom_ids, groups, ngeom, camera_names, znear_m, textured = aux
+        return cls(**dict(zip(cls._ARRAY_FIELDS, children)), geom_ids=geom_ids, groups=groups, ngeom=ngeom,
+                   camera_names=camera_names, znear_m=znear_m, textured=textured)
+
+    @property
+    def num_drawn(self) -> int:
+        return len(self.geom_ids)
+
+    def camera_id(self, camera: int | str) -> int:
+        """A model camera id from a name or an id."""
+        if isinstance(camera, str):
+            if camera not in self.camera_names:
+                raise RenderError(f"unknown camera {camera!r}; the model's cameras are {list(self.camera_names)}")
+            return self.camera_names.index(camera)
+        camera = int(camera)
+        if not 0 <= camera < len(self.camera_names):
+            raise RenderError(f"camera id {camera} out of range: the model has {len(self.camera_names)} cameras")
+        return camera
+
+    @classmethod
+    def from_model(cls, mj_model: mujoco.MjModel, *, groups: Sequence[int] = DEFAULT_VISIBLE_GROUPS,
+                   geom_filter: Callable[[mujoco.MjModel, int], bool] | None = None,
+                   background: Sequence[float] = (0.0, 0.0, 0.0), znear_m: float | None = None) -> RenderScene:
+        """Collect the geoms to draw.
+
+        A geom is drawn when its group is in ``groups`` (MuJoCo's default visible groups 0-2), its alpha is
+        positive, and ``geom_filter(mj_model, geom_id)`` (if given) is True. Drawn geoms must be primitives
+        (plane, sphere, capsule, ellipsoid, cylinder, box); a drawn mesh/hfield/sdf raises ``RenderError``
+        naming it (exclude it with ``groups`` or ``geom_filter``). Colours follow MuJoCo (geom rgba, or the
+        material's when the geom keeps the default rgba); a plane's 2D RGB texture is sampled (nearest texel)
+        and multiplied in; other textures are ignored; alpha only decides visibility (no transparency).
+        ``znear_m`` defaults to MuJoCo's near clip, ``vis.map.znear * stat.extent``.
+        """
+        groups = tuple(int(g) for g in groups)
+        drawn = []
+        for geom_id in range(mj_model.ngeom):
+            if int(mj_model.geom_group[geom_id]) not in groups or _default_rgba(mj_model, geom_id)[3] <= 0:
+                continue
+            if geom_filter is not None and not geom_filter(mj_model, geom_id):
+                continue
+            gtype = int(mj_model.geom_type[geom_id])
+            if gtype not in SUPPORTED_GEOM_TYPES:
+                name = mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_GEOM, geom_id) or f"#{geom_id}"
+                raise RenderError(
+                    f"geom {name!r} (id {geom_id}, group {int(mj_model.geom_group[geom_id])}) has type "
+                    f"{mujoco.mjtGeom(gtype).name}; the renderer draws only "
+                    f"{[_TYPE_NAMES[t] for t in SUPPORTED_GEOM_TYPES]}: exclude it with groups= or geom_filter=")
+            drawn.append((gtype, geom_id))
+        if not drawn:
+            raise RenderError(f"no geom to draw: none is a visible primitive in groups {groups} passing geom_filter")
+        drawn.sort()  # by type, then id: each type's geoms are one contiguous slice
+        geom_ids = [g for _, g in drawn]
+        type_groups, start = [], 0
+        for gtype in sorted({t for t, _ in drawn}):
+            count = sum(1 for t, _ in drawn if t == gtype)
+            type_groups.append((gtype, start, start + count))
+            start += count
+
+        tex_chunks, tex_offsets, n_texels = [], {}, 0
+        tex_adr, tex_w, tex_h, tex_rep, tex_uni = [], [], [], [], []
+        for gtype, geom_id in drawn:
+            matid = int(mj_model.geom_matid[geom_id])
+            tex = _rgb_texture_id(mj_model, matid) if gtype == PLANE else -1
+            if tex >= 0 and tex not in tex_offsets:
+                w, h, nch = int(mj_model.tex_width[tex]), int(mj_model.tex_height[tex]), int(mj_model.tex_nchannel[tex])
+                adr = int(mj_model.tex_adr[tex])
+                texels = np.asarray(mj_model.tex_data[adr:adr + w * h * nch], np.float32).reshape(h * w, nch)
+                texels = np.repeat(texels[:, :1], 3, axis=1) if nch == 1 else texels[:, :3]
+                tex_offsets[tex] = n_texels
+                tex_chunks.append(texels / 255.0)
+                n_texels += h * w
+            tex_adr.append(tex_offsets[tex] if tex >= 0 else -1)
+            tex_w.append(int(mj_model.tex_width[tex]) if tex >= 0 else 1)
+            tex_h.append(int(mj_model.tex_height[tex]) if tex >= 0 else 1)
+            tex_rep.append(np.asarray(mj_model.mat_texrepeat[matid], np.float32) if tex >= 0 else np.ones(2, np.float32))
+            tex_uni.append(bool(mj_model.mat_texuniform[matid]) if tex >= 0 else False)
+        texture = np.concatenate(tex_chunks) if tex_chunks else np.ones((1, 3), np.float32)
+
+        def material(field, default):
+            return np.asarray([float(getattr(mj_model, field)[m]) if m >= 0 else default
+                               for m in (int(mj_model.geom_matid[g]) for g in geom_ids)], np.float32)
+
+        cameras = tuple(mujoco.mj_id2name(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, i) or f"camera{i}"
+                        for i in range(mj_model.ncam))
+        if znear_m is None:
+            znear_m = float(mj_model.vis.map.znear * mj_model.stat.extent)
+        return cls(size=jnp.asarray(mj_model.geom_size[geom_ids], jnp.float32),
+                   rgba=jnp.asarray(np.stack([_default_rgba(mj_model, g) for g in geom_ids])),
+                   specular=jnp.asarray(material("mat_specular", 0.5)),
+                   shininess=jnp.asarray(material("mat_shininess", 0.5)),
+                   emission=jnp.asarray(material("mat_emission", 0.0)),
+                   tex_adr=jnp.asarray(tex_adr, jnp.int32), tex_width=jnp.asarray(tex_w, jnp.int32),
+                   tex_height=jnp.asarray(tex_h, jnp.int32), tex_repeat=jnp.asarray(np.stack(tex_rep)),
+                   tex_uniform=jnp.asarray(tex_uni), texture=jnp.asarray(texture, jnp.float32),
+                   background=jnp.asarray(background, jnp.float32), geom_ids=geom_ids, groups=type_groups,
+                   ngeom=int(mj_model.ngeom), camera_names=cameras, znear_m=float(znear_m), textured=bool(tex_chunks))
+
+
+# ----------------------------------------------------------------------------------------------- rays
+
+
+def _dot(a, b):
+    """Dot product of two 3-tuples of broadcastable arrays, as explicit multiply-adds."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _safe(x):
+    """x with magnitudes below _TINY replaced by +-_TINY (keeps 1/x finite)."""
+    return jnp.where(jnp.abs(x) < _TINY, jnp.where(x < 0, -_TINY, _TINY), x)
+
+
+def _group_distances(gtype, pos, mat, size, origin, direction, tmin):
+    """Entry distance of rays into one type's geoms; inf where missed.
+
+    pos (n, 3), mat (n, 3, 3), size (n, 3); origin and direction (R, 3) or (1, 3), directions unit length.
+    Returns (R, n). Only front-facing entries beyond ``tmin`` count (a ray starting inside a geom misses it).
+    """
+    inf = jnp.float32(jnp.inf)
+    oc = tuple(origin[:, None, k] - pos[None, :, k] for k in range(3))  # ray origin relative to geom centre
+    d = tuple(direction[:, None, k] for k in range(3))
+    axis = lambda k: tuple(mat[None, :, j, k] for j in range(3))  # local axis k in world coordinates
+    s0, s1, s2 = (size[None, :, k] for k in range(3))
+
+    if gtype == SPHERE:
+        b = _dot(d, oc)
+        disc = b * b - (_dot(oc, oc) - s0 * s0)
+        t = -b - jnp.sqrt(jnp.maximum(disc, 0.0))
+        return jnp.where((disc >= 0) & (t > tmin), t, inf)
+
+    if gtype in (CAPSULE, CYLINDER):
+        z = axis(2)
+        dz, oz = _dot(d, z), _dot(oc, z)
+        b_full, c_full = _dot(d, oc), _dot(oc, oc)
+        a_xy = jnp.maximum(1.0 - dz * dz, 0.0)
+        b_xy = b_full - dz * oz
+        c_xy = c_full - oz * oz - s0 * s0
+        disc = b_xy * b_xy - a_xy * c_xy
+        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+        parallel = a_xy < 1e-9
+        if gtype == CAPSULE:
+            t_side = (-b_xy - sq) / jnp.where(parallel, 1.0, a_xy)
+            t_side = jnp.where((disc >= 0) & ~parallel & (jnp.abs(oz + t_side * dz) <= s1) & (t_side > tmin),
+                               t_side, inf)
+            t = t_side
+            for sign in (1.0, -1.0):  # the end spheres at local z = +-half-length
+                b_cap = b_full - sign * s1 * dz
+                disc_cap = b_cap * b_cap - (c_full - 2.0 * sign * s1 * oz + s1 * s1 - s0 * s0)
+                t_cap = -b_cap - jnp.sqrt(jnp.maximum(disc_cap, 0.0))
+                t = jnp.minimum(t, jnp.where((disc_cap >= 0) & (t_cap > tmin), t_cap, inf))
+            return t
+        a_safe = jnp.where(parallel, 1.0, a_xy)
+        t_in = jnp.where(parallel, -inf, (-b_xy - sq) / a_safe)
+        t_out = jnp.where(parallel, inf, (-b_xy + sq) / a_safe)
+        radial_ok = jnp.where(parallel, c_xy <= 0, disc >= 0)
+        inv_dz = 1.0 / _safe(dz)
+        tz1, tz2 = (-s1 - oz) * inv_dz, (s1 - oz) * inv_dz
+        near = jnp.maximum(t_in, jnp.minimum(tz1, tz2))
+        far = jnp.minimum(t_out, jnp.maximum(tz1, tz2))
+        return jnp.where(radial_ok & (near <= far) & (near > tmin), near, inf)
+
+    if gtype == PLANE:
+        z = axis(2)
+        dn, on = _dot(d, z), _dot(oc, z)
+        t = -on / _safe(dn)
+        ok = (dn < -_TINY) & (t > tmin)
+        for k, half in ((0, s0), (1, s1)):
+            a = axis(k)
+            coord = _dot(oc, a) + t * _dot(d, a)
+            ok &= (half <= 0) | (jnp.abs(coord) <= half)
+        return jnp.where(ok, t, inf)
+
+    # box and ellipsoid need the full local frame
+    lo = tuple(_dot(oc, axis(k)) for k in range(3))
+    ld = tuple(_dot(d, axis(k)) for k in range(3))
+    if gtype == ELLIPSOID:
+        lo = (lo[0] / s0, lo[1] / s1, lo[2] / s2)
+        ld = (ld[0] / s0, ld[1] / s1, ld[2] / s2)
+        a, b, c = _dot(ld, ld), _dot(ld, lo), _dot(lo, lo) - 1.0
+        disc = b * b - a * c
+        t = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / a
+        return jnp.where((disc >= 0) & (t > tmin), t, inf)
+    if gtype == BOX:
+        near, far = None, None
+        for k, half in enumerate((s0, s1, s2)):
+            inv = 1.0 / _safe(ld[k])
+            t1, t2 = (-half - lo[k]) * inv, (half - lo[k]) * inv
+            lo_t, hi_t = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+            near = lo_t if near is None else jnp.maximum(near, lo_t)
+            far = hi_t if far is None else jnp.minimum(far, hi_t)
+        return jnp.where((near <= far) & (near > tmin), near, inf)
+    raise RenderError(f"unsupported geom type {gtype}")
+
+
+def _nearest(scene: RenderScene, pos, mat, origin, direction, tmin, *, with_index=True, skip_planes=False):
+    """Nearest entry over all drawn geoms: (distance (R,), drawn index (R,) int32 or None); inf where missed."""
+    best_t, best_i = None, None
+    for gtype, start, stop in scene.groups:
+        if skip_planes and gtype == PLANE:
+            continue
+        t = _group_distances(gtype, pos[start:stop], mat[start:stop], scene.size[start:stop], origin, direction, tmin)
+        group_t = jnp.min(t, axis=1)
+        group_i = (jnp.argmin(t, axis=1).astype(jnp.int32) + start) if with_index else None
+        if best_t is None:
+            best_t, best_i = group_t, group_i
+        else:
+            closer = group_t < best_t
+            best_t = jnp.where(closer, group_t, best_t)
+            best_i = jnp.where(closer, group_i, best_i) if with_index else None
+    if best_t is None:  # every group skipped
+        best_t = jnp.full(direction.shape[:1], jnp.inf, jnp.float32)
+    return best_t, best_i
+
+
+def _drawn_poses(scene: RenderScene, geom_xpos, geom_xmat):
+    ids = np.asarray(scene.geom_ids)
+    geom_xpos = jnp.asarray(geom_xpos, jnp.float32)
+    geom_xmat = jnp.asarray(geom_xmat, jnp.float32).reshape(-1, 3, 3)
+    if geom_xpos.shape != (scene.ngeom, 3) or geom_xmat.shape[0] != scene.ngeom:
+        raise RenderError(f"geom_xpos {geom_xpos.shape} / geom_xmat {geom_xmat.shape}: expected ({scene.ngeom}, 3) "
+                          f"and ({scene.ngeom}, 3, 3) for the model's {scene.ngeom} geoms")
+    return geom_xpos[ids], geom_xmat[ids]
+
+
+def cast_rays(scene: RenderScene, geom_xpos, geom_xmat, origins, directions, *, tmin: float = 0.0):
+    """Nearest hit of rays against the drawn geoms.
+
+    origins (R, 3) or (3,), directions (R, 3) (any non-zero length); geom_xpos (ngeom, 3), geom_xmat
+    (ngeom, 3, 3) or (ngeom, 9). Returns (distance (R,) float32 along the *unit* direction, inf where missed;
+    model geom id (R,) int32, -1 where missed).
+    """
+    pos, mat = _drawn_poses(scene, geom_xpos, geom_xmat)
+    directions = jnp.asarray(directions, jnp.float32).reshape(-1, 3)
+    directions = directions / jnp.sqrt(jnp.sum(directions * directions, axis=1, keepdims=True))
+    origins = jnp.asarray(origins, jnp.float32).reshape(-1, 3)
+    t, idx = _nearest(scene, pos, mat, origins, directions, tmin)
+    geom_id = jnp.where(jnp.isfinite(t), jnp.asarray(scene.geom_ids, jnp.int32)[idx], -1)
+    return t, geom_id
+
+
+def camera_rays(cam_xmat, fovy_deg, height: int, width: int):
+    """Unit world-frame ray directions through pixel centres, (height * width, 3), row-major from top-left."""
+    cam_xmat = jnp.asarray(cam_xmat, jnp.float32).reshape(3, 3)
+    tan_half = jnp.tan(jnp.deg2rad(jnp.asarray(fovy_deg, jnp.float32)) / 2.0)
+    rows = (np.arange(height, dtype=np.float32) + 0.5) / height
+    cols = (np.arange(width, dtype=np.float32) + 0.5) / width
+    y = ((1.0 - 2.0 * rows)[:, None] * np.ones((1, width), np.float32)).reshape(-1)  # +1 at the top
+    x = ((2.0 * cols - 1.0)[None, :] * np.ones((height, 1), np.float32) * (width / height)).reshape(-1)
+    cx, cy = x * tan_half, y * tan_half
+    world = [cx * cam_xmat[k, 0] + cy * cam_xmat[k, 1] - cam_xmat[k, 2] for k in range(3)]
+    norm = jnp.sqrt(world[0] * world[0] + world[1] * world[1] + world[2] * world[2])
+    return jnp.stack([w / norm for w in world], axis=1)
+
+
+# ----------------------------------------------------------------------------------------------- shading
+
+
+def _surface(scene: RenderScene, pos, mat, idx, points):
+    """Outward world normals (R, 3) and local hit points (3-tuple of (R,)) at ``points`` on drawn geoms ``idx``."""
+    p_pos, p_mat, size = pos[idx], mat[idx], scene.size[idx]
+    rel = tuple(points[:, k] - p_pos[:, k] for k in range(3))
+    local = tuple(_dot(rel, tuple(p_mat[:, j, k] for j in range(3))) for k in range(3))
+    gtype = jnp.zeros(idx.shape, jnp.int32)
+    for t, start, stop in scene.groups:
+        gtype = jnp.where((idx >= start) & (idx < stop), t, gtype)
+    x, y, z = local
+    sx, sy, sz = size[:, 0], size[:, 1], size[:, 2]
+    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
+    # box: the face whose slab the point is deepest on
+    ax, ay, az = jnp.abs(x) / sx, jnp.abs(y) / jnp.maximum(sy, _TINY), jnp.abs(z) / jnp.maximum(sz, _TINY)
+    on_x = (ax >= ay) & (ax >= az)
+    on_y = ~on_x & (ay >= az)
+    on_z = ~on_x & ~on_y
+    box = (jnp.where(on_x, jnp.sign(x), 0.0), jnp.where(on_y, jnp.sign(y), 0.0), jnp.where(on_z, jnp.sign(z), 0.0))
+    capsule = (x, y, z - jnp.clip(z, -sy, sy))
+    radial = jnp.sqrt(x * x + y * y)
+    on_cap = jnp.abs(z) / jnp.maximum(sy, _TINY) >= radial / sx
+    cylinder = (jnp.where(on_cap, 0.0, x), jnp.where(on_cap, 0.0, y), jnp.where(on_cap, jnp.sign(z), 0.0))
+    ellipsoid = (x / (sx * sx), y / jnp.maximum(sy * sy, _TINY), z / jnp.maximum(sz * sz, _TINY))
+    candidates = {SPHERE: (x, y, z), CAPSULE: capsule, ELLIPSOID: ellipsoid, CYLINDER: cylinder, BOX: box,
+                  PLANE: (zero, zero, one)}
+    normal_local = [zero, zero, zero]
+    for t, _, _ in scene.groups:
+        for k in range(3):
+            normal_local[k] = jnp.where(gtype == t, candidates[t][k], normal_local[k])
+    normal = [_dot(tuple(normal_local), tuple(p_mat[:, k, j] for j in range(3))) for k in range(3)]
+    length = jnp.sqrt(_dot(normal, normal))
+    normal = jnp.stack([n / jnp.maximum(length, _TINY) for n in normal], axis=1)
+    return normal, local, gtype
+
+
+def _texture_rgb(scene: RenderScene, idx, local, gtype):
+    """Texture colour (R, 3) of plane hits (ones elsewhere), nearest texel, repeating."""
+    adr, w, h = scene.tex_adr[idx], scene.tex_width[idx], scene.tex_height[idx]
+    rep, uniform, size = scene.tex_repeat[idx], scene.tex_uniform[idx], scene.size[idx]
+    # MuJoCo's plane mapping (checked against mujoco.Renderer): texture columns run along +x from the
+    # plane's -x edge, rows along -y from its +y edge; one texture spans 2 / texrepeat metres (texuniform)
+    # or the plane's full extent / texrepeat; an infinite plane's edges are taken at 0.
+    coords = []
+    for k, sign in ((0, 1.0), (1, -1.0)):
+        half = jnp.maximum(size[:, k], 0.0)
+        per_unit = jnp.where(uniform | (half <= 0), rep[:, k] / 2.0, rep[:, k] / jnp.maximum(2.0 * half, _TINY))
+        u = (half + sign * local[k]) * per_unit
+        coords.append(u - jnp.floor(u))
+    col = jnp.clip(jnp.floor(coords[0] * w.astype(jnp.float32)).astype(jnp.int32), 0, w - 1)
+    row = jnp.clip(jnp.floor(coords[1] * h.astype(jnp.float32)).astype(jnp.int32), 0, h - 1)
+    texel = scene.texture[jnp.clip(adr + row * w + col, 0, scene.texture.shape[0] - 1)]
+    use = ((adr >= 0) & (gtype == PLANE))[:, None]
+    return jnp.where(use, texel, 1.0)
+
+
+def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direction, t, idx, *, shadows: bool):
+    """Linear RGB (R, 3) in [0, 1] of each ray's nearest hit; background where missed."""
+    hit = jnp.isfinite(t)
+    t_safe = jnp.where(hit, t, 0.0)
+    idx = jnp.where(hit, idx, 0)
+    points = origin + t_safe[:, None] * direction
+    normal, local, gtype = _surface(scene, pos, mat, idx, points)
+    facing = jnp.sum(normal * direction, axis=1, keepdims=True) > 0
+    normal = jnp.where(facing, -normal, normal)
+    base = rgba_drawn[idx, :3]
+    if scene.textured:
+        base = base * _texture_rgb(scene, idx, local, gtype)
+    spec_strength, exponent = scene.specular[idx][:, None], (scene.shininess[idx] * 128.0)[:, None]
+    # the headlight travels along the view ray: Lambert n.(-d), half vector = -d
+    n_dot_view = jnp.maximum(-jnp.sum(normal * direction, axis=1, keepdims=True), 0.0)
+    diffuse_sum = light.ambient + light.headlight_diffuse * n_dot_view
+    specular_sum = light.headlight_specular * spec_strength * jnp.power(n_dot_view, exponent)
+    shadow_origin = points + _SHADOW_BIAS_M * normal
+    for i in range(light.num_lights):
+        to_light_point = light.position[i] - points
+        dist_point = jnp.sqrt(jnp.sum(to_light_point * to_light_point, axis=1, keepdims=True))
+        to_light_dir = jnp.broadcast_to(-light.direction[i], points.shape)
+        to_light = jnp.where(light.is_point[i], to_light_point / jnp.maximum(dist_point, _TINY),
+                             to_light_dir / jnp.sqrt(jnp.sum(light.direction[i] ** 2)))
+        lambert = jnp.maximum(jnp.sum(normal * to_light, axis=1, keepdims=True), 0.0)
+        half = to_light - direction
+        half = half / jnp.maximum(jnp.sqrt(jnp.sum(half * half, axis=1, keepdims=True)), _TINY)
+        n_dot_h = jnp.maximum(jnp.sum(normal * half, axis=1, keepdims=True), 0.0)
+        spec = jnp.where(lambert > 0, spec_strength * jnp.power(n_dot_h, exponent), 0.0)
+        visible = jnp.ones_like(lambert)
+        if shadows:
+            t_block, _ = _nearest(scene, pos, mat, shadow_origin, to_light, 0.0, with_index=False, skip_planes=True)
+            t_max = jnp.where(light.is_point[i], dist_point[:, 0], jnp.inf)
+            blocked = (t_block < t_max) & light.cast_shadow[i]
+            visible = jnp.where(blocked[:, None], 0.0, 1.0)
+        diffuse_sum = diffuse_sum + light.diffuse[i] * lambert * visible
+        specular_sum = specular_sum + light.specular[i] * spec * visible
+    emission = scene.emission[idx][:, None]
+    colour = base * (diffuse_sum + emission) + specular_sum
+    return jnp.where(hit[:, None], colour, scene.background)
+
+
+def quantize(colour):
+    """float RGB in [0, 1] -> uint8, round half up after clamping."""
+    return jnp.floor(jnp.clip(colour, 0.0, 1.0) * 255.0 + 0.5).astype(jnp.uint8)
+
+
+def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *, fovy_deg, height: int, width: int,
+                  light: Light | None = None, geom_rgba=None, shadows: bool = True):
+    """RGB image (height, width, 3) uint8 of one camera of one world.
+
+    geom_xpos (ngeom, 3), geom_xmat (ngeom, 3, 3) or (ngeom, 9): poses of every model geom (mjx/MjData
+    fields). cam_pos (3,), cam_xmat (3, 3) or (9,): the camera frame (looks along -z, +y up). fovy_deg:
+    vertical field of view. light: ``Light`` (default ``Light.directional()``). geom_rgba: (ngeom, 4) colour
+    override (e.g. a randomised ``mjx.Model.geom_rgba``), else the scene's colours. shadows: cast one shadow
+    ray per pixel per light (about doubles the cost). Pure; ``jit`` with height/width/shadows static and
+    ``vmap`` over worlds.
+    """
+    if height <= 0 or width <= 0:
+        raise RenderError(f"image size must be positive, got height={height}, width={width}")
+    light = Light.directional() if light is None else light
+    if not isinstance(light, Light):
+        raise RenderError(f"light must be a jaxact.sim.render.Light, got {type(light).__name__}; build one from "
+                          f"model light fields with Light.from_model(mj_model, light_dir=..., light_diffuse=...)")
+    pos, mat = _drawn_poses(scene, geom_xpos, geom_xmat)
+    if geom_rgba is None:
+        rgba_drawn = scene.rgba
+    else:
+        geom_rgba = jnp.asarray(geom_rgba, jnp.float32)
+        if geom_rgba.shape != (scene.ngeom, 4):
+            raise RenderError(f"geom_rgba has shape {geom_rgba.shape}; expected ({scene.ngeom}, 4), one RGBA per "
+                              f"model geom")
+        rgba_drawn = geom_rgba[np.asarray(scene.geom_ids)]
+    origin = jnp.asarray(cam_pos, jnp.float32).reshape(1, 3)
+    direction = camera_rays(cam_xmat, fovy_deg, height, width)
+    t, idx = _nearest(scene, pos, mat, origin, direction, jnp.float32(scene.znear_m))
+    colour = _shade(scene, pos, mat, light, rgba_drawn, origin, direction, t, idx, shadows=shadows)
+    return quantize(colour).reshape(height, width, 3)
+
+
+def render_cameras(scene: RenderScene, mjx_model, mjx_data, camera_ids: Sequence[int | str], height: int, width: int,
+                   light: Light | None = None, geom_rgba=None, *, shadows: bool = True):
+    """Images (C, height, width, 3) uint8 of the given cameras (ids or names, static) of one world.
+
+    Reads ``geom_xpos``, ``geom_xmat``, ``cam_xpos``, ``cam_xmat`` from ``mjx_data`` (an ``mjx.Data`` or
+    ``mujoco.MjData``) and ``cam_fovy`` from ``mjx_model`` (``mjx.Model`` or ``mujoco.MjModel``).
+    ``geom_rgba`` (ngeom, 4) overrides colours, e.g. ``mjx_model.geom_rgba`` after colour randomisation.
+    """
+    if len(camera_ids) == 0:
+        raise RenderError("camera_ids is empty: name at least one camera")
+    cam_xmat = jnp.asarray(mjx_data.cam_xmat).reshape(-1, 3, 3)
+    images = []
+    for camera in camera_ids:
+        cam = scene.camera_id(camera)
+        images.append(render_camera(scene, mjx_data.geom_xpos, mjx_data.geom_xmat, mjx_data.cam_xpos[cam],
+                                    cam_xmat[cam], fovy_deg=mjx_model.cam_fovy[cam], height=height, width=width,
+                                    light=light, geom_rgba=geom_rgba, shadows=shadows))
+    return jnp.stack(images)
