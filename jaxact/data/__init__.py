@@ -1,1 +1,5 @@
 """LeRobotDataset I/O (v3.0 and v2.1), the v3.0 writer and the streaming training loader."""
+
+from jaxact.data.errors import DatasetError, FrameTimestampError
+from jaxact.data.dataset import LeRobotDataset, open_dataset
+from jaxact.data.stats import aggregate_stats, compute_episode_stats, load_norm_stats, save_norm_stats

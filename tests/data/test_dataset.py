@@ -1,0 +1,221 @@
+"""Reading LeRobotDataset folders: metadata, items, action chunks, the episode fast path, v3.0 / v2.1 / images.
+
+The tiny datasets are described in conftest.py: each camera frame's colour encodes its (episode, frame), so a
+frame taken from the wrong place in a concatenated mp4 is caught.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+import jaxact.data
+import jaxact.data.video as video
+from conftest import (
+    FPS, HEIGHT, LENGTHS, TASKS, EPISODE_TASK, TOP, WIDTH, WRIST,
+    action_values, frame_image, nearest_code, reward_values, state_values,
+)
+from jaxact.data import open_dataset
+
+
+def _expected_rows():
+    """(episode_index, frame_index) of every global row."""
+    return [(e, f) for e, n in enumerate(LENGTHS) for f in range(n)]
+
+
+def _global_stats(values_fn):
+    values = np.concatenate([values_fn(e, n) for e, n in enumerate(LENGTHS)]).astype(np.float64)
+    return values.mean(0), values.std(0), values.min(0), values.max(0)
+
+
+@pytest.fixture(params=["v3", "v21"])
+def video_dataset(request, tiny_v3, tiny_v21):
+    root = tiny_v3 if request.param == "v3" else tiny_v21
+    with open_dataset(root) as ds:
+        yield ds
+
+
+def test_metadata(video_dataset):
+    ds = video_dataset
+    assert ds.version in ("v3.0", "v2.1")
+    assert ds.fps == FPS
+    assert ds.robot_type == "so101_follower"
+    assert ds.camera_keys == (TOP, WRIST)
+    assert ds.features["observation.state"]["shape"] == [6]
+    assert ds.num_frames == sum(LENGTHS) == len(ds)
+    assert ds.num_episodes == len(LENGTHS)
+    np.testing.assert_array_equal(ds.episode_indices, [0, 1, 2])
+    np.testing.assert_array_equal(ds.episode_lengths, LENGTHS)
+    assert [ds.episode_length(e) for e in range(3)] == list(LENGTHS)
+    assert [ds.episode_task(e) for e in range(3)] == [TASKS[t] for t in EPISODE_TASK]
+    assert ds.tasks == dict(enumerate(TASKS))
+
+
+def test_stats(video_dataset):
+    """v3.0 reads meta/stats.json; v2.1 aggregates episodes_stats.jsonl; both equal the pooled numbers."""
+    for key, values_fn in (("observation.state", state_values), ("action", action_values)):
+        mean, std, low, high = _global_stats(values_fn)
+        stats = video_dataset.stats[key]
+        np.testing.assert_allclose(stats["mean"], mean, rtol=1e-6)
+        np.testing.assert_allclose(stats["std"], std, rtol=1e-6)
+        np.testing.assert_allclose(stats["min"], low)
+        np.testing.assert_allclose(stats["max"], high)
+        np.testing.assert_array_equal(stats["count"], [sum(LENGTHS)])
+
+
+def test_get_returns_lerobot_item_at_every_row(video_dataset):
+    ds = video_dataset
+    horizon = 4
+    for index, (episode, frame) in enumerate(_expected_rows()):
+        item = ds.get(index, action_horizon=horizon)
+        length = LENGTHS[episode]
+        assert int(item["index"]) == index
+        assert int(item["episode_index"]) == episode and int(item["frame_index"]) == frame
+        assert item["timestamp"] == np.float32(frame / FPS)
+        assert item["task"] == TASKS[EPISODE_TASK[episode]]
+        assert item["observation.state"].dtype == np.float32 and item["observation.state"].shape == (6,)
+        np.testing.assert_array_equal(item["observation.state"], state_values(episode, length)[frame])
+        steps = frame + np.arange(horizon)
+        np.testing.assert_array_equal(item["action"], action_values(episode, length)[np.minimum(steps, length - 1)])
+        assert item["action"].shape == (horizon, 6)
+        np.testing.assert_array_equal(item["action_is_pad"], steps >= length)
+        assert item["next.reward"] == reward_values(episode, length)[frame]
+        for key in (TOP, WRIST):
+            image = item[key]
+            assert image.dtype == np.uint8 and image.shape == (HEIGHT, WIDTH, 3)
+            assert nearest_code(image) == (episode, frame), (key, index)
+            assert np.abs(image.astype(int) - frame_image(episode, frame, key)).mean() < 4
+
+
+def test_get_without_horizon_and_index_errors(video_dataset):
+    ds = video_dataset
+    item = ds.get(7)
+    assert item["action"].shape == (6,) and "action_is_pad" not in item
+    np.testing.assert_array_equal(ds[7]["observation.state"], item["observation.state"])
+    np.testing.assert_array_equal(ds.get(-1)["observation.state"], state_values(2, 4)[3])
+    with pytest.raises(IndexError, match="index 15 is out of range .* 15 frames"):
+        ds.get(15)
+    with pytest.raises(KeyError, match="episode_index 7 is not in"):
+        ds.episode_length(7)
+    with pytest.raises(KeyError, match="'observation.images.side' is not a camera"):
+        next(ds.iter_episode_frames(0, "observation.images.side"))
+
+
+def test_iter_episode_frames_equals_random_access(video_dataset):
+    ds = video_dataset
+    for episode, key in itertools.product(range(3), (TOP, WRIST)):
+        frames = list(ds.iter_episode_frames(episode, key))
+        assert len(frames) == LENGTHS[episode]
+        start = sum(LENGTHS[:episode])
+        for frame_index, frame in enumerate(frames):
+            np.testing.assert_array_equal(frame, ds.get(start + frame_index)[key])
+            assert nearest_code(frame) == (episode, frame_index)
+
+
+def test_iter_episode_frames_resizes_while_decoding(video_dataset):
+    frames = list(video_dataset.iter_episode_frames(1, TOP, size=(12, 16)))
+    assert [f.shape for f in frames] == [(12, 16, 3)] * LENGTHS[1]
+    assert [nearest_code(f) for f in frames] == [(1, f) for f in range(LENGTHS[1])]
+
+
+def test_iterations_over_one_file_may_interleave(tiny_v3):
+    """Two episodes of the same concatenated mp4 iterated in lockstep, with random access in between."""
+    with open_dataset(tiny_v3) as ds:
+        first, second = ds.iter_episode_frames(1, WRIST), ds.iter_episode_frames(2, WRIST)
+        for frame_index, (a, b) in enumerate(zip(first, second)):
+            assert nearest_code(ds.get(frame_index)[WRIST]) == (0, frame_index)
+            assert nearest_code(a) == (1, frame_index) and nearest_code(b) == (2, frame_index)
+
+
+def test_iter_episode_frames_seeks_once(tiny_v3, monkeypatch):
+    """The fast path seeks once per episode and decodes forward; it never seeks per frame."""
+    seeks = []
+    real_open = video._open
+
+    class CountingContainer:
+        def __init__(self, container):
+            self._container = container
+
+        def seek(self, *args, **kwargs):
+            seeks.append(args)
+            return self._container.seek(*args, **kwargs)
+
+        def __getattr__(self, name):
+            return getattr(self._container, name)
+
+    def counting_open(path):
+        container, stream = real_open(path)
+        return CountingContainer(container), stream
+
+    monkeypatch.setattr(video, "_open", counting_open)
+    ds = open_dataset(tiny_v3)
+    seeks.clear()
+    frames = list(ds.iter_episode_frames(1, TOP))
+    assert len(frames) == LENGTHS[1] and len(seeks) == 1
+    # The seek targets the episode's first frame inside the file: from_timestamp 0.6 s, minus one tick.
+    container, stream = real_open(ds._video_file[TOP][1])
+    assert seeks[0][0] == round(0.6 / stream.time_base) - 1
+    container.close()
+
+
+def test_episode_columns(video_dataset):
+    columns = video_dataset.episode_columns(1)
+    assert set(columns) == {"observation.state", "action", "next.reward", "timestamp", "frame_index",
+                            "episode_index", "index", "task_index"}
+    np.testing.assert_array_equal(columns["observation.state"], state_values(1, 5))
+    np.testing.assert_array_equal(columns["action"], action_values(1, 5))
+    np.testing.assert_array_equal(columns["index"], np.arange(6, 11))
+    np.testing.assert_array_equal(columns["frame_index"], np.arange(5))
+    assert columns["timestamp"].dtype == np.float32 and columns["action"].shape == (5, 6)
+    with pytest.raises(ValueError, match="read-only"):
+        columns["action"][0, 0] = 1.0
+
+
+def test_v3_video_spans_follow_each_camera_own_files(tiny_v3):
+    """Each camera's chunk/file and from_timestamp come from its own metadata columns, not the data's."""
+    ds = open_dataset(tiny_v3)
+    assert [p.name for p in ds._video_file[WRIST]] == ["file-000.mp4", "file-001.mp4", "file-001.mp4"]
+    assert [p.name for p in ds._video_file[TOP]] == ["file-000.mp4"] * 3
+    assert [p.name for p in ds._episode_data_file] == ["file-000.parquet", "file-000.parquet", "file-001.parquet"]
+    np.testing.assert_allclose(ds._from_timestamp[TOP], [0.0, 0.6, 1.1])
+    np.testing.assert_allclose(ds._from_timestamp[WRIST], [0.0, 0.0, 0.5])
+
+
+def test_v3_stats_rebuilt_from_episode_metadata_when_stats_json_is_absent(v3_copy):
+    (v3_copy / "meta" / "stats.json").unlink()
+    ds = open_dataset(v3_copy)
+    mean, std, low, high = _global_stats(state_values)
+    np.testing.assert_allclose(ds.stats["observation.state"]["mean"], mean, rtol=1e-6)
+    np.testing.assert_allclose(ds.stats["observation.state"]["std"], std, rtol=1e-6)
+    np.testing.assert_array_equal(ds.stats["observation.state"]["count"], [sum(LENGTHS)])
+
+
+def test_v21_stats_fall_back_to_stats_json(v21_copy):
+    (v21_copy / "meta" / "episodes_stats.jsonl").unlink()
+    (v21_copy / "meta" / "stats.json").write_text('{"action": {"mean": [1.0], "std": [2.0], "count": [3]}}')
+    ds = open_dataset(v21_copy)
+    assert set(ds.stats) == {"action"}
+    np.testing.assert_array_equal(ds.stats["action"]["std"], [2.0])
+
+
+def test_image_features(tiny_v3_images):
+    """Image features: PNG bytes in the parquet, decoded losslessly; same API as video cameras."""
+    ds = open_dataset(tiny_v3_images)
+    assert ds.camera_keys == (TOP,) and ds.image_keys == (TOP,) and ds.video_keys == ()
+    for index, (episode, frame) in enumerate(_expected_rows()):
+        item = ds.get(index, action_horizon=2)
+        np.testing.assert_array_equal(item[TOP], frame_image(episode, frame, TOP))
+    for episode in range(3):
+        frames = list(ds.iter_episode_frames(episode, TOP))
+        np.testing.assert_array_equal(np.stack(frames), [frame_image(episode, f, TOP) for f in range(LENGTHS[episode])])
+        small = list(ds.iter_episode_frames(episode, TOP, size=(12, 16)))
+        assert small[0].shape == (12, 16, 3)
+        np.testing.assert_allclose(small[0].reshape(-1, 3).mean(0), frame_image(episode, 0, TOP)[0, 0], atol=1)
+
+
+def test_package_exports():
+    assert jaxact.data.open_dataset is open_dataset
+    assert issubclass(jaxact.data.DatasetError, ValueError)
+    assert issubclass(jaxact.data.FrameTimestampError, jaxact.data.DatasetError)
