@@ -3,3 +3,5 @@
 from jaxact.data.errors import DatasetError, FrameTimestampError
 from jaxact.data.dataset import LeRobotDataset, open_dataset
 from jaxact.data.stats import aggregate_stats, compute_episode_stats, load_norm_stats, save_norm_stats
+from jaxact.data.writer import DatasetWriter, so101_features
+from jaxact.data import stats
