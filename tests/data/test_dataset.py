@@ -7,6 +7,8 @@ frame taken from the wrong place in a concatenated mp4 is caught.
 from __future__ import annotations
 
 import itertools
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -219,3 +221,71 @@ def test_package_exports():
     assert jaxact.data.open_dataset is open_dataset
     assert issubclass(jaxact.data.DatasetError, ValueError)
     assert issubclass(jaxact.data.FrameTimestampError, jaxact.data.DatasetError)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Golden fixtures: datasets written by the real lerobot (0.6.1 v3.0, 0.3.3 v2.1) and every item lerobot
+# returned for them (tests/fixtures/README.md). Frames must equal lerobot's decoding exactly, as uint8.
+# ------------------------------------------------------------------------------------------------------------
+
+GOLDEN_ROOT = Path(__file__).resolve().parents[1] / "fixtures" / "datasets"
+GOLDEN = ("lerobot06_v30_av1", "lerobot06_v30_h264", "lerobot06_v30_images", "lerobot06_v30_rollover", "lerobot03_v21")
+
+
+def _golden(name):
+    root = GOLDEN_ROOT / name
+    return root, np.load(root / "golden_items.npz"), json.loads((root / "golden_meta.json").read_text())
+
+
+@pytest.mark.parametrize("name", GOLDEN)
+def test_golden_items_equal_lerobot(name):
+    root, golden, meta = _golden(name)
+    horizon = len(meta["delta_timestamps"]["action"])
+    with open_dataset(root) as ds:
+        assert ds.version == meta["codebase_version"] and ds.fps == meta["fps"]
+        assert ds.num_frames == meta["num_frames"] and ds.num_episodes == meta["num_episodes"]
+        for index in range(ds.num_frames):
+            item = ds.get(index, action_horizon=horizon)
+            assert item["task"] == meta["item_tasks"][index]
+            for key in golden.files:
+                expected = golden[key][index]
+                assert np.asarray(item[key]).dtype == expected.dtype, (key, index)
+                np.testing.assert_array_equal(item[key], expected, err_msg=f"{name} {key} index {index}")
+
+
+@pytest.mark.parametrize("name", GOLDEN)
+def test_golden_episode_frames_equal_lerobot(name):
+    """The sequential fast path gives the frames lerobot gives item by item."""
+    root, golden, meta = _golden(name)
+    with open_dataset(root) as ds:
+        assert list(ds.camera_keys) == meta["camera_keys"]
+        for key in ds.camera_keys:
+            frames = [frame for e in ds.episode_indices for frame in ds.iter_episode_frames(e, key)]
+            np.testing.assert_array_equal(np.stack(frames), golden[key], err_msg=f"{name} {key}")
+        for episode in ds.episode_indices:
+            columns = ds.episode_columns(episode)
+            rows = golden["episode_index"] == episode
+            np.testing.assert_array_equal(columns["observation.state"], golden["observation.state"][rows])
+            np.testing.assert_array_equal(columns["action"], golden["action"][rows][:, 0])
+
+
+@pytest.mark.parametrize("name", GOLDEN)
+def test_golden_metadata_and_stats_equal_lerobot(name):
+    root, _, meta = _golden(name)
+    with open_dataset(root) as ds:
+        assert ds.robot_type == meta["robot_type"]
+        assert ds.episode_lengths.tolist() == meta["episode_lengths"]
+        assert [ds.episode_task(e) for e in ds.episode_indices] == meta["episode_tasks"]
+        assert {str(k): v for k, v in ds.tasks.items()} == meta["tasks"]
+        assert set(ds.stats) == set(meta["stats"])
+        for feature, stats in meta["stats"].items():
+            assert set(ds.stats[feature]) == set(stats), feature
+            for stat, value in stats.items():
+                np.testing.assert_allclose(ds.stats[feature][stat], value, rtol=1e-9, atol=0, err_msg=f"{feature}/{stat}")
+        if ds.version == "v3.0":
+            for position, row in enumerate(meta["episodes"]):
+                for key in ds.video_keys:
+                    assert ds._from_timestamp[key][position] == row[f"videos/{key}/from_timestamp"]
+                    path = ds._video_file[key][position]
+                    assert path.parent.name == f"chunk-{row[f'videos/{key}/chunk_index']:03d}"
+                    assert path.name == f"file-{row[f'videos/{key}/file_index']:03d}.mp4"
