@@ -5,3 +5,4 @@ from jaxact.data.dataset import LeRobotDataset, open_dataset
 from jaxact.data.stats import aggregate_stats, compute_episode_stats, load_norm_stats, save_norm_stats
 from jaxact.data.writer import DatasetWriter, so101_features
 from jaxact.data import stats
+from jaxact.data.loader import CacheBudgetError, Loader, LoaderConfig, split_episodes
