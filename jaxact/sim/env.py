@@ -75,7 +75,7 @@ class EnvConfig:
     """
 
     control_hz: float = 10.0
-    episode_steps: int = 100
+    episode_steps: int = 80
     top_size_hw: tuple[int, int] = (96, 128)
     wrist_size_hw: tuple[int, int] = (96, 128)
     render: bool = True
