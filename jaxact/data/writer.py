@@ -28,6 +28,7 @@ double (lerobot stores integer min/max of a one-frame episode as int64).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -542,11 +543,12 @@ class DatasetWriter:
         self._user_keys = [k for k in features if k not in DEFAULT_FEATURES]
         self._numeric_user_keys = [k for k in self._user_keys if features[k]["dtype"] != "video"]
         self._data_keys = [k for k, spec in features.items() if spec["dtype"] != "video"]
+        hf_features = {"info": {"features": {k: _hf_feature(features[k]) for k in self._data_keys}}}
+        # `datasets` adds a 16-hex fingerprint of the table's history; here: one of the features JSON.
+        hf_features["fingerprint"] = hashlib.sha256(json.dumps(hf_features).encode()).hexdigest()[:16]
         self._data_schema = pa.schema(
             [pa.field(k, _arrow_type(features[k])) for k in self._data_keys],
-            metadata={"huggingface": json.dumps(
-                {"info": {"features": {k: _hf_feature(features[k]) for k in self._data_keys}}}
-            )},
+            metadata={"huggingface": json.dumps(hf_features)},
         )
         self._tasks: dict[str, int] = {}
         self._stats: dict[str, dict[str, np.ndarray]] | None = None
