@@ -57,7 +57,7 @@ def _open(path: Path):
         raise DatasetError(f"{path}: cannot be opened as a video container ({error}); expected an mp4") from error
     if not container.streams.video:
         container.close()
-        raise DatasetError(f"{path}: has no video stream; expected one video stream")
+        raise DatasetError(f"{path}: has no video stream (is it truncated?); expected one video stream")
     stream = container.streams.video[0]
     stream.thread_type = "AUTO"
     return container, stream
@@ -190,7 +190,7 @@ def _nearest_frames(
             except _AV_ERRORS as error:
                 raise DatasetError(
                     f"{path}: decoding failed while reading {_where(episode_index, frame_at(position))} "
-                    f"(t={float(query_s[position]):.6f} s): {error}"
+                    f"(t={float(query_s[position]):.6f} s): {error}; the file may be truncated or damaged"
                 ) from error
             if frame.pts is not None:
                 return float(frame.pts * time_base), frame
@@ -204,14 +204,14 @@ def _nearest_frames(
         if previous is None and current is None:
             raise FrameTimestampError(
                 f"{path}: no frame could be decoded at or after t={query:.6f} s for "
-                f"{_where(episode_index, frame_at(position))}"
+                f"{_where(episode_index, frame_at(position))}; the file may be truncated or damaged"
             )
         if current is None or (previous is not None and query - previous[0] <= current[0] - query):
             best = previous
         else:
             best = current
         if abs(best[0] - query) > tolerance_s:
-            ending = " (the video ends there)" if current is None else ""
+            ending = " (the video ends there: is the file truncated?)" if current is None else ""
             raise FrameTimestampError(
                 f"{path}: {_where(episode_index, frame_at(position))} queries t={query:.6f} s but the nearest "
                 f"decoded frame is at t={best[0]:.6f} s{ending}: off by {abs(best[0] - query):.6f} s, more than "
