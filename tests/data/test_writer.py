@@ -1,0 +1,318 @@
+"""jaxact.data.DatasetWriter: v3.0 folders laid out as lerobot 0.6.1 writes them, read back by open_dataset."""
+
+import json
+from pathlib import Path
+
+import av
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from jaxact.data import DatasetError, DatasetWriter, open_dataset, so101_features
+from jaxact.data import writer as writer_module
+from jaxact.features import SO101_MOTOR_FEATURE_NAMES
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "datasets"
+CAMERAS = ("observation.images.top", "observation.images.wrist")
+SOURCE = np.load(FIXTURES / "source_frames.npz")
+SOURCE_META = json.loads((FIXTURES / "source_tasks.json").read_text())
+EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"
+DATA_FILE = "data/chunk-000/file-000.parquet"
+
+
+def write_fixture_source(root, **create_kwargs) -> Path:
+    """Record B's fixture content (3 episodes, 12/17/9 frames, 2 cameras) with jaxact's writer."""
+    features = so101_features({"top": (48, 64), "wrist": (32, 48)})
+    episode_index = SOURCE["episode_index"]
+    with DatasetWriter.create(root, fps=SOURCE_META["fps"], features=features,
+                              robot_type=SOURCE_META["robot_type"], **create_kwargs) as writer:
+        for i in range(len(episode_index)):
+            frame = {key: SOURCE[key][i] for key in ("observation.state", "action", *CAMERAS)}
+            writer.add_frame(frame, task=SOURCE_META["episode_tasks"][episode_index[i]])
+            if i + 1 == len(episode_index) or episode_index[i + 1] != episode_index[i]:
+                writer.save_episode()
+    return Path(root)
+
+
+def tiny_features():
+    return {
+        "observation.state": {"dtype": "float32", "shape": [2], "names": ["a", "b"]},
+        "next.reward": {"dtype": "float32", "shape": [1], "names": None},
+        "observation.images.cam": {"dtype": "video", "shape": [16, 16, 3], "names": ["height", "width", "channels"]},
+    }
+
+
+def tiny_frame(value=0.0):
+    return {
+        "observation.state": np.array([value, -value], np.float32),
+        "next.reward": np.float32(value),
+        "observation.images.cam": np.full((16, 16, 3), int(value * 10) % 256, np.uint8),
+    }
+
+
+def record(writer, lengths, task="reach"):
+    for length in lengths:
+        for t in range(length):
+            writer.add_frame(tiny_frame(t), task=task)
+        writer.save_episode()
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    """B's fixture content written by jaxact, once per codec."""
+    base = tmp_path_factory.mktemp("written")
+    return {
+        "lerobot06_v30_av1": write_fixture_source(base / "av1"),
+        "lerobot06_v30_h264": write_fixture_source(base / "h264", video_codec="h264"),
+    }
+
+
+@pytest.mark.parametrize("fixture", ["lerobot06_v30_av1", "lerobot06_v30_h264"])
+def test_metadata_files_equal_lerobots_for_the_same_frames(written, fixture):
+    ours, theirs = written[fixture], FIXTURES / fixture
+    for name in ("meta/info.json", "meta/stats.json"):
+        assert json.loads((ours / name).read_text()) == json.loads((theirs / name).read_text()), name
+    # Every episode-metadata cell, video offsets and per-episode stats included.
+    assert pq.read_table(ours / EPISODES_FILE).to_pylist() == pq.read_table(theirs / EPISODES_FILE).to_pylist()
+    assert pq.read_table(ours / "meta/tasks.parquet").to_pylist() == pq.read_table(theirs / "meta/tasks.parquet").to_pylist()
+    assert pq.read_table(ours / DATA_FILE).to_pylist() == pq.read_table(theirs / DATA_FILE).to_pylist()
+    ours_files = sorted(p.relative_to(ours).as_posix() for p in ours.rglob("*") if p.is_file())
+    theirs_files = sorted(p.relative_to(theirs).as_posix() for p in theirs.rglob("*") if p.is_file()
+                          and not p.name.startswith("golden_"))
+    assert ours_files == theirs_files
+    assert (ours / "meta/info.json").read_text().startswith('{\n    "codebase_version": "v3.0",\n    "fps": 10,')
+
+
+@pytest.mark.parametrize("relative", [DATA_FILE, EPISODES_FILE, "meta/tasks.parquet"])
+def test_parquet_schemas_equal_lerobots_field_by_field(written, relative):
+    ours = pq.ParquetFile(written["lerobot06_v30_av1"] / relative)
+    theirs = pq.ParquetFile(FIXTURES / "lerobot06_v30_av1" / relative)
+    assert ours.schema_arrow.names == theirs.schema_arrow.names
+    assert [str(t) for t in ours.schema_arrow.types] == [str(t) for t in theirs.schema_arrow.types]
+    assert ours.metadata.num_row_groups == theirs.metadata.num_row_groups
+    assert [ours.metadata.row_group(i).num_rows for i in range(ours.metadata.num_row_groups)] == [
+        theirs.metadata.row_group(i).num_rows for i in range(theirs.metadata.num_row_groups)]
+    ours_meta, theirs_meta = ours.schema_arrow.metadata or {}, theirs.schema_arrow.metadata or {}
+    assert set(ours_meta) == set(theirs_meta)
+    for key in theirs_meta:
+        ours_json, theirs_json = json.loads(ours_meta[key]), json.loads(theirs_meta[key])
+        assert set(ours_json) == set(theirs_json)
+        if key == b"huggingface":
+            assert ours_json["info"] == theirs_json["info"]
+            assert len(ours_json["fingerprint"]) == len(theirs_json["fingerprint"]) == 16
+        if key == b"pandas":  # what pandas reads the index back from
+            for field in ("index_columns", "column_indexes", "columns", "attributes", "pandas_version"):
+                assert ours_json[field] == theirs_json[field], field
+
+
+@pytest.mark.parametrize("fixture", ["lerobot06_v30_av1", "lerobot06_v30_h264"])
+def test_open_dataset_reads_back_what_was_written(written, fixture):
+    ds = open_dataset(written[fixture])
+    golden = np.load(FIXTURES / fixture / "golden_items.npz")
+    golden_meta = json.loads((FIXTURES / fixture / "golden_meta.json").read_text())
+    assert (ds.version, ds.fps, ds.num_frames, ds.num_episodes) == ("v3.0", 10, 38, 3)
+    assert ds.episode_lengths.tolist() == [12, 17, 9]
+    for i in range(ds.num_frames):
+        item = ds.get(i, action_horizon=5)
+        for key in ("observation.state", "action", "action_is_pad", "timestamp", "frame_index", "episode_index", "index"):
+            np.testing.assert_array_equal(np.asarray(item[key]), golden[key][i], err_msg=f"{key} at {i}")
+        assert item["task"] == golden_meta["item_tasks"][i]
+        for camera in CAMERAS:
+            error = np.abs(item[camera].astype(np.int16) - SOURCE[camera][i].astype(np.int16)).mean()
+            assert error < 6.0, (camera, i, error)  # lossy codec: mean error about 2 (AV1) to 4 (h264)
+
+
+def test_frames_sit_at_from_timestamp_plus_timestamp_in_the_concatenated_mp4(written):
+    root = written["lerobot06_v30_av1"]
+    episodes = pq.read_table(root / EPISODES_FILE).to_pylist()
+    for camera in CAMERAS:
+        with av.open(str(root / f"videos/{camera}/chunk-000/file-000.mp4")) as container:
+            stream = container.streams.video[0]
+            pts_s = [float(frame.pts * stream.time_base) for frame in container.decode(stream)]
+        expected = [row[f"videos/{camera}/from_timestamp"] + t / 10 for row in episodes for t in range(row["length"])]
+        np.testing.assert_allclose(pts_s, expected, atol=1e-9)
+        assert episodes[-1][f"videos/{camera}/to_timestamp"] == pytest.approx(3.8, abs=1e-12)
+
+
+def test_rollover_puts_episodes_in_new_files_and_restarts_from_timestamp(tmp_path, monkeypatch):
+    # Sizes measured in KiB instead of MiB so that tiny files cross the caps.
+    monkeypatch.setattr(writer_module, "_MIB", 1024)
+    root = tmp_path / "rollover"
+    with DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264", chunks_size=2,
+                              data_files_size_in_mb=0.001, video_files_size_in_mb=1000) as writer:
+        record(writer, [4, 6, 3])
+    rows = pq.read_table(root / EPISODES_FILE).to_pylist()
+    assert [(r["data/chunk_index"], r["data/file_index"]) for r in rows] == [(0, 0), (0, 1), (1, 0)]
+    for r in rows:
+        assert pq.read_table(root / writer_module.DATA_PATH.format(
+            chunk_index=r["data/chunk_index"], file_index=r["data/file_index"])).column("episode_index").to_pylist() == [
+            r["episode_index"]] * r["length"]
+    # 1000 KiB holds every mp4: one video file, episodes back to back.
+    key = "videos/observation.images.cam"
+    assert [(r[f"{key}/file_index"], r[f"{key}/from_timestamp"]) for r in rows] == [(0, 0.0), (0, 0.8), (0, 2.0)]
+
+    root_small = tmp_path / "rollover_video"
+    with DatasetWriter.create(root_small, fps=5, features=tiny_features(), video_codec="h264", chunks_size=2,
+                              video_files_size_in_mb=0.5) as writer:
+        record(writer, [4, 6, 3])
+    rows = pq.read_table(root_small / EPISODES_FILE).to_pylist()
+    assert [(r[f"{key}/chunk_index"], r[f"{key}/file_index"], r[f"{key}/from_timestamp"]) for r in rows] == [
+        (0, 0, 0.0), (0, 1, 0.0), (1, 0, 0.0)]
+    assert json.loads((root_small / "meta/info.json").read_text())["video_files_size_in_mb"] == 0.5
+    ds = open_dataset(root_small)
+    assert ds.num_frames == 13
+    np.testing.assert_array_equal(ds.get(10)["observation.state"], [0.0, -0.0])
+    assert ds.get(12)["observation.images.cam"].mean() == pytest.approx(20, abs=3)
+
+
+def test_scalar_features_multi_task_episodes_and_tasks_parquet(tmp_path):
+    root = tmp_path / "tasks"
+    with DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264") as writer:
+        for t, task in enumerate(["reach", "grasp", "reach"]):
+            writer.add_frame(tiny_frame(t), task=task)
+        writer.save_episode()
+        writer.add_frame(tiny_frame(1), task="lift")
+        writer.add_frame(tiny_frame(2), task="grasp")
+        writer.save_episode()
+        assert writer.tasks == {"reach": 0, "grasp": 1, "lift": 2}
+    assert pq.read_table(root / "meta/tasks.parquet").to_pylist() == [
+        {"task_index": 0, "task": "reach"}, {"task_index": 1, "task": "grasp"}, {"task_index": 2, "task": "lift"}]
+    assert [r["tasks"] for r in pq.read_table(root / EPISODES_FILE).to_pylist()] == [["reach", "grasp"], ["lift", "grasp"]]
+    data = pq.read_table(root / DATA_FILE)
+    assert str(data.schema.field("next.reward").type) == "float"
+    assert data.column("task_index").to_pylist() == [0, 1, 0, 2, 1]
+    assert data.column("timestamp").to_pylist() == [np.float32(t / 5) for t in (0, 1, 2, 0, 1)]
+    ds = open_dataset(root)
+    assert [ds.get(i)["task"] for i in range(5)] == ["reach", "grasp", "reach", "lift", "grasp"]
+    assert json.loads((root / "meta/info.json").read_text())["total_tasks"] == 3
+
+
+def test_so101_features_layout():
+    features = so101_features({"top": (480, 640), "observation.images.wrist": (240, 320)})
+    assert list(features) == ["observation.state", "action", "observation.images.top", "observation.images.wrist"]
+    for key in ("observation.state", "action"):
+        assert features[key] == {"dtype": "float32", "shape": [6], "names": list(SO101_MOTOR_FEATURE_NAMES)}
+    assert features["observation.images.top"] == {
+        "dtype": "video", "shape": [480, 640, 3], "names": ["height", "width", "channels"]}
+    with pytest.raises(ValueError, match="'top'.*\\(height, width\\)"):
+        so101_features({"top": (480, 640, 3)})
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("observation.state", np.zeros(3, np.float32), r"'observation.state'.*float32 of shape \(2,\).*shape \(3,\)"),
+    ("observation.state", np.array(["a", "b"]), r"'observation.state'.*dtype float32.*got dtype <U1"),
+    ("observation.state", np.array([np.nan, 0], np.float32), r"'observation.state'.*non-finite"),
+    ("observation.images.cam", np.zeros((16, 16, 3), np.float32), r"'observation.images.cam'.*uint8.*\(16, 16, 3\).*float32"),
+    ("observation.images.cam", np.zeros((3, 16, 16), np.uint8), r"'observation.images.cam'.*got uint8 of shape \(3, 16, 16\)"),
+])
+def test_add_frame_names_the_feature_shape_and_dtype_of_a_bad_value(tmp_path, key, value, message):
+    with DatasetWriter.create(tmp_path / "bad", fps=5, features=tiny_features(), video_codec="h264") as writer:
+        frame = tiny_frame(1)
+        frame[key] = value
+        with pytest.raises(DatasetError, match=message):
+            writer.add_frame(frame, task="reach")
+        assert writer.episode_num_frames == 0  # the bad frame left nothing behind
+        writer.add_frame(tiny_frame(1), task="reach")
+        writer.save_episode()
+
+
+def test_add_frame_rejects_missing_extra_and_reserved_keys_and_empty_tasks(tmp_path):
+    with DatasetWriter.create(tmp_path / "keys", fps=5, features=tiny_features(), video_codec="h264") as writer:
+        frame = tiny_frame()
+        del frame["next.reward"]
+        with pytest.raises(DatasetError, match=r"missing \['next.reward'\]"):
+            writer.add_frame(frame, task="reach")
+        with pytest.raises(DatasetError, match=r"unexpected \['timestamp'\].*set by the writer"):
+            writer.add_frame({**tiny_frame(), "timestamp": 0.0}, task="reach")
+        with pytest.raises(DatasetError, match="task must be a non-empty string"):
+            writer.add_frame(tiny_frame(), task="")
+        with pytest.raises(DatasetError, match="no frames were added"):
+            writer.save_episode()
+        # float64 and int values of the same kind are cast to the declared float32.
+        writer.add_frame({**tiny_frame(), "observation.state": np.array([1.5, 2.0]), "next.reward": 1}, task="reach")
+        writer.save_episode()
+    data = pq.read_table(tmp_path / "keys" / DATA_FILE)
+    assert data.column("observation.state").to_pylist() == [[1.5, 2.0]] and data.column("next.reward").to_pylist() == [1.0]
+
+
+@pytest.mark.parametrize("features, message", [
+    ({"a/b": {"dtype": "float32", "shape": [1]}}, "must not contain '/'"),
+    ({"timestamp": {"dtype": "float32", "shape": [1]}}, "added by the writer"),
+    ({"cam": {"dtype": "video", "shape": [15, 16, 3], "names": ["height", "width", "channels"]}}, "even height and width"),
+    ({"cam": {"dtype": "video", "shape": [16, 16, 3], "names": None}}, r"names None must be \['height', 'width', 'channels'\]"),
+    ({"cam": {"dtype": "image", "shape": [16, 16, 3], "names": ["height", "width", "channels"]}}, "declare it 'video'"),
+    ({"x": {"dtype": "float32", "shape": [2, 3]}}, "must be 1-D"),
+    ({"x": {"dtype": "string", "shape": [1]}}, "not a numpy dtype nor 'video'"),
+    ({"x": {"dtype": "float32", "shape": [3], "names": ["a"]}}, r"1 names for shape \[3\]"),
+])
+def test_create_rejects_bad_feature_declarations(tmp_path, features, message):
+    with pytest.raises(DatasetError, match=message):
+        DatasetWriter.create(tmp_path / "f", fps=5, features=features)
+    assert not (tmp_path / "f").exists()
+
+
+def test_create_rejects_bad_settings(tmp_path):
+    with pytest.raises(DatasetError, match="fps must be a positive int"):
+        DatasetWriter.create(tmp_path / "a", fps=7.5, features=tiny_features())
+    with pytest.raises(DatasetError, match="video_codec 'mjpeg'"):
+        DatasetWriter.create(tmp_path / "a", fps=5, features=tiny_features(), video_codec="mjpeg")
+    with pytest.raises(DatasetError, match="chunks_size must be a positive int"):
+        DatasetWriter.create(tmp_path / "a", fps=5, features=tiny_features(), chunks_size=0)
+
+
+def test_create_never_writes_over_existing_files(tmp_path):
+    user_folder = tmp_path / "mine"
+    user_folder.mkdir()
+    (user_folder / "notes.txt").write_text("keep me")
+    with pytest.raises(DatasetError, match="exists and is not empty"):
+        DatasetWriter.create(user_folder, fps=5, features=tiny_features())
+    with pytest.raises(DatasetError, match="holds no meta/info.json.*left untouched"):
+        DatasetWriter.create(user_folder, fps=5, features=tiny_features(), overwrite=True)
+    assert (user_folder / "notes.txt").read_text() == "keep me"
+
+    dataset = tmp_path / "ds"
+    with DatasetWriter.create(dataset, fps=5, features=tiny_features(), video_codec="h264") as writer:
+        record(writer, [3])
+    with pytest.raises(DatasetError, match="refusing to write over it"):
+        DatasetWriter.create(dataset, fps=5, features=tiny_features())
+    assert open_dataset(dataset).num_frames == 3
+    with DatasetWriter.create(dataset, fps=5, features=tiny_features(), video_codec="h264", overwrite=True) as writer:
+        record(writer, [2])
+    assert open_dataset(dataset).num_frames == 2
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    DatasetWriter.create(empty, fps=5, features=tiny_features()).finalize()
+    assert json.loads((empty / "meta/info.json").read_text())["total_episodes"] == 0
+
+
+def test_an_error_mid_episode_keeps_the_saved_episodes_readable(tmp_path):
+    root = tmp_path / "crash"
+    with pytest.raises(RuntimeError, match="robot unplugged"):
+        with DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264") as writer:
+            record(writer, [4, 3])
+            writer.add_frame(tiny_frame(7), task="reach")
+            raise RuntimeError("robot unplugged")
+    ds = open_dataset(root)
+    assert (ds.num_episodes, ds.num_frames) == (2, 7)
+    assert ds.get(6)["observation.images.cam"].mean() == pytest.approx(20, abs=3)
+    assert not (root / writer_module.STAGING_DIR).exists()
+    with pytest.raises(DatasetError, match="finalized"):
+        writer.add_frame(tiny_frame(), task="reach")
+
+
+def test_a_writer_abandoned_mid_episode_leaves_a_readable_dataset(tmp_path):
+    root = tmp_path / "abandoned"
+    writer = DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264")
+    record(writer, [5])
+    for t in range(3):  # never saved, as if the process died here
+        writer.add_frame(tiny_frame(t), task="reach")
+    ds = open_dataset(root)
+    assert (ds.num_episodes, ds.num_frames) == (1, 5)
+    assert not [p for p in root.rglob("*.tmp")]
+    with pytest.raises(DatasetError, match="3 frames were added after the last save_episode"):
+        writer.finalize()
+    writer.discard_episode()
+    writer.finalize()
+    assert not (root / writer_module.STAGING_DIR).exists()
+    assert open_dataset(root).num_frames == 5
