@@ -314,6 +314,7 @@ class LeRobotDataset:
         self._containers = ContainerCache(max_open_videos)
         self._row_group_lock = threading.Lock()
         self._row_group_cache: OrderedDict = OrderedDict()
+        self._image_parquet_files: dict[Path, pq.ParquetFile] = {}
 
         layout = "v3.0" if self.version == "v3.0" else "v2.1"
         self._data_template = self.info.get("data_path") or DEFAULT_DATA_PATH[layout]
@@ -654,11 +655,18 @@ class LeRobotDataset:
 
     def _check_videos(self) -> None:
         """Every referenced mp4 exists and opens, has the feature's frame size, and holds its episodes' spans."""
+        if not self.video_keys:
+            return
+        # v2.1 has no to_timestamp: an episode's own file must last until its last frame's timestamp + 1/fps.
+        last_rows = self._row_to - 1
+        v21_ends = self._columns["timestamp"][last_rows].astype(np.float64) + 1.0 / self.fps
         for key in self.video_keys:
             height, width = self._camera_hw[key]
-            files = self._video_file[key]
-            for path in dict.fromkeys(files):
-                positions = [p for p, f in enumerate(files) if f == path]
+            ends = self._to_timestamp[key] if self._to_timestamp[key] is not None else v21_ends
+            by_file: dict[Path, list[int]] = {}
+            for position, path in enumerate(self._video_file[key]):
+                by_file.setdefault(path, []).append(position)
+            for path, positions in by_file.items():
                 if not path.is_file():
                     episode = int(self.episode_indices[positions[0]])
                     raise DatasetError(f"{path}: missing; it holds {key!r} of episode {episode}")
@@ -670,17 +678,12 @@ class LeRobotDataset:
                     )
                 if info.duration_s is None:
                     continue
-                ends = self._to_timestamp[key]
-                if ends is None:  # v2.1: one episode per file, its frames at timestamp
-                    ends = np.array([
-                        self._columns["timestamp"][self._row_to[p] - 1] + 1.0 / self.fps for p in range(self.num_episodes)
-                    ])
-                for position in positions:
-                    if ends[position] > info.duration_s + 1.0 / self.fps:
-                        raise DatasetError(
-                            f"{path}: lasts {info.duration_s:.6f} s, but episode {int(self.episode_indices[position])} "
-                            f"of {key!r} ends at {float(ends[position]):.6f} s in it; the file may be truncated"
-                        )
+                latest = positions[int(np.argmax(ends[positions]))]
+                if ends[latest] > info.duration_s + 1.0 / self.fps:
+                    raise DatasetError(
+                        f"{path}: lasts {info.duration_s:.6f} s, but episode {int(self.episode_indices[latest])} "
+                        f"of {key!r} ends at {float(ends[latest]):.6f} s in it; the file may be truncated"
+                    )
 
     # --------------------------------------------------------------------------------------------------------
     # Stats
@@ -820,7 +823,10 @@ class LeRobotDataset:
             column = self._row_group_cache.get(cache_key)
             if column is None:
                 try:
-                    table = pq.ParquetFile(path, memory_map=True).read_row_group(group, columns=[key])
+                    parquet = self._image_parquet_files.get(path)
+                    if parquet is None:
+                        parquet = self._image_parquet_files[path] = pq.ParquetFile(path, memory_map=True)
+                    table = parquet.read_row_group(group, columns=[key])
                 except (pa.ArrowException, OSError) as error:
                     raise DatasetError(f"{path}: reading image column {key!r} row group {group} failed ({error})") from error
                 column = table.column(key).combine_chunks().field("bytes")
@@ -865,7 +871,7 @@ class LeRobotDataset:
         if not 0 <= row < self.num_frames:
             raise IndexError(f"index {index} is out of range for {self.root} with {self.num_frames} frames")
         position = int(self._episode_of_row[row])
-        item = {key: values[row] for key, values in self._columns.items()}
+        item = {key: (values[row].copy() if values.ndim > 1 else values[row]) for key, values in self._columns.items()}
         item["task"] = self._tasks[int(item["task_index"])]
         if action_horizon is not None:
             if ACTION not in self._columns:
