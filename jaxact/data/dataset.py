@@ -308,6 +308,13 @@ class LeRobotDataset:
         self.image_keys = tuple(k for k, f in self.features.items() if f["dtype"] == "image")
         self.camera_keys = tuple(k for k, f in self.features.items() if f["dtype"] in VISUAL_DTYPES)
         self._camera_hw = {k: _image_hw(self.features[k], k, self._info_path) for k in self.camera_keys}
+        for key in self.video_keys:
+            video_info = self.features[key].get("info") or {}
+            if video_info.get("is_depth_map") or video_info.get("video.is_depth_map"):
+                raise DatasetError(
+                    f"{self._info_path}: field 'features.{key}.info' marks a depth-map video (12-bit gray, "
+                    "dequantised by LeRobot); this reader decodes RGB cameras only"
+                )
         self._column_keys = tuple(
             k for k, f in self.features.items() if f["dtype"] not in VISUAL_DTYPES + SKIPPED_DTYPES
         )

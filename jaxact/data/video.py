@@ -134,7 +134,7 @@ def probe_video(path: Path, cache: ContainerCache | None = None) -> VideoStreamI
 
 
 def _to_rgb(frame: av.VideoFrame, size: tuple[int, int] | None) -> np.ndarray:
-    if size is None:
+    if size is None or tuple(size) == (frame.height, frame.width):
         array = frame.to_ndarray(format="rgb24")
     else:
         height, width = size

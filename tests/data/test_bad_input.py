@@ -324,3 +324,9 @@ def test_nan_in_state_v21(v21_copy):
     _edit_column(path, "observation.state", poison)
     with pytest.raises(DatasetError, match=_names(path, "column 'observation.state' is not finite at episode 1 frame 4")):
         open_dataset(v21_copy)
+
+
+def test_depth_map_video_is_refused(v3_copy):
+    path = _edit_info(v3_copy, lambda info: info["features"][WRIST]["info"].update(is_depth_map=True))
+    with pytest.raises(DatasetError, match=_names(path, f"field 'features.{WRIST}.info' marks a depth-map video")):
+        open_dataset(v3_copy)

@@ -289,3 +289,32 @@ def test_golden_metadata_and_stats_equal_lerobot(name):
                     path = ds._video_file[key][position]
                     assert path.parent.name == f"chunk-{row[f'videos/{key}/chunk_index']:03d}"
                     assert path.name == f"file-{row[f'videos/{key}/file_index']:03d}.mp4"
+
+
+def test_two_dimensional_feature_from_nested_lists(v3_copy):
+    """A (2, 3) feature stored as list<list<float>> (the storage of datasets' Array2D) reads as (T, 2, 3)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    info_path = v3_copy / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["features"]["observation.effort"] = {"dtype": "float32", "shape": [2, 3], "names": None}
+    info_path.write_text(json.dumps(info))
+    for path in sorted((v3_copy / "data").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        index = table.column("index").to_numpy()
+        effort = [np.full((2, 3), i, np.float32) + np.arange(3) for i in index]
+        table = table.append_column("observation.effort", pa.array([e.tolist() for e in effort],
+                                                                   pa.list_(pa.list_(pa.float32()))))
+        pq.write_table(table, path)
+    ds = open_dataset(v3_copy)
+    assert ds.get(7)["observation.effort"].shape == (2, 3)
+    np.testing.assert_array_equal(ds.get(7)["observation.effort"], np.full((2, 3), 7.0) + np.arange(3))
+    assert ds.episode_columns(2)["observation.effort"].shape == (4, 2, 3)
+
+
+def test_resize_to_native_size_is_the_native_frame(tiny_v3):
+    ds = open_dataset(tiny_v3)
+    native = list(ds.iter_episode_frames(0, TOP))
+    same = list(ds.iter_episode_frames(0, TOP, size=(HEIGHT, WIDTH)))
+    np.testing.assert_array_equal(np.stack(native), np.stack(same))
