@@ -16,9 +16,11 @@ import threading
 import time
 from pathlib import Path
 
+import av
 import numpy as np
 import pytest
 
+from jaxact.data import open_dataset
 from jaxact.data.errors import DatasetError
 from jaxact.data.loader import (
     CacheBudgetError,
@@ -350,10 +352,12 @@ def test_memory_mapped_cache_gives_identical_batches_and_is_removed_at_close(tmp
 
 
 def test_cache_over_budget_is_refused_naming_the_megabytes():
-    ds = ArrayDataset(lengths=(100, 100), hw=(480, 640))
-    needed_mb = 200 * 480 * 640 * 3 * 2 / 2**20
-    with pytest.raises(CacheBudgetError, match=rf"needs {needed_mb:.1f} MB .*cache_budget_mb=100"):
-        Loader(ds, LoaderConfig(cache_budget_mb=100))
+    ds = ArrayDataset(lengths=(3, 4), hw=(480, 640))
+    needed_mb = 7 * 480 * 640 * 3 * 2 / 2**20
+    with pytest.raises(CacheBudgetError, match=rf"needs {needed_mb:.1f} MB .*cache_budget_mb=10"):
+        Loader(ds, LoaderConfig(cache_budget_mb=10))
+    with Loader(ds, LoaderConfig(batch_size=2, image_size=(24, 32), cache_budget_mb=10)) as loader:
+        assert loader.cache_mb == 7 * 24 * 32 * 3 * 2 / 2**20
     assert ds.decode_calls == [] and loader_threads() == []
 
 
@@ -413,3 +417,94 @@ def test_interpreter_exits_promptly_with_an_unclosed_loader(tmp_path):
     assert "started [0, 1]" in result.stdout
     # Decoding everything would take 42 frames x 2 cameras x 0.2 s / workers; exit must not wait for it.
     assert elapsed < 8.0
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Loader on real datasets: LeRobot 0.6.1 / 0.3.3 fixtures (with the items lerobot itself returned) and A's tiny_v3.
+
+FIXTURES = REPO_ROOT / "tests" / "fixtures" / "datasets"
+GOLDEN_DATASETS = ("lerobot06_v30_av1", "lerobot06_v30_h264", "lerobot06_v30_images", "lerobot06_v30_rollover",
+                   "lerobot03_v21")
+
+
+def global_index(ds, episode_index, frame_index):
+    starts = np.concatenate([[0], np.cumsum(ds.episode_lengths)[:-1]])
+    return int(starts[np.searchsorted(ds.episode_indices, episode_index)] + frame_index)
+
+
+@pytest.mark.parametrize("name", GOLDEN_DATASETS)
+def test_batches_equal_lerobot_items_and_ds_get(name):
+    ds = open_dataset(FIXTURES / name)
+    golden = np.load(FIXTURES / name / "golden_items.npz")
+    horizon = golden[ACTION].shape[1]
+    config = LoaderConfig(batch_size=5, action_horizon=horizon, drop_last=False, seed=4, num_decode_workers=2)
+    with Loader(ds, config) as loader:
+        batches = collect(loader)
+    seen = set()
+    for batch in batches:
+        for row in range(len(batch["frame_index"])):
+            index = global_index(ds, batch["episode_index"][row], batch["frame_index"][row])
+            seen.add(index)
+            item = ds.get(index, action_horizon=horizon)
+            for key in (OBS_STATE, ACTION, ACTION_IS_PAD, "episode_index", "frame_index", *ds.camera_keys):
+                np.testing.assert_array_equal(batch[key][row], golden[key][index], err_msg=f"{key} vs lerobot")
+                np.testing.assert_array_equal(batch[key][row], item[key], err_msg=f"{key} vs ds.get")
+    assert seen == set(range(ds.num_frames))
+    assert golden[ACTION_IS_PAD].any()  # the fixture does reach past episode ends
+
+
+def test_resized_images_equal_pyav_resize_of_the_same_frames():
+    root = FIXTURES / "lerobot06_v30_av1"  # one mp4 per camera holding the episodes in order
+    ds = open_dataset(root)
+    height, width = 20, 36
+    resized = {}
+    for key in ds.camera_keys:
+        with av.open(str(root / "videos" / key / "chunk-000" / "file-000.mp4")) as container:
+            frames = [f.to_ndarray(format="rgb24", width=width, height=height) for f in container.decode(video=0)]
+        assert len(frames) == ds.num_frames
+        resized[key] = np.stack(frames)
+    config = LoaderConfig(batch_size=4, action_horizon=2, image_size=(height, width), drop_last=False)
+    with Loader(ds, config) as loader:
+        batches = collect(loader)
+    for batch in batches:
+        for key in ds.camera_keys:
+            assert batch[key].shape[1:] == (height, width, 3)
+            indices = [global_index(ds, e, f) for e, f in zip(batch["episode_index"], batch["frame_index"])]
+            np.testing.assert_array_equal(batch[key], resized[key][indices], err_msg=key)
+
+
+def test_norm_stats_of_the_training_split_on_a_real_dataset():
+    ds = open_dataset(FIXTURES / "lerobot06_v30_av1")
+    split = split_episodes(ds.episode_indices, (1, 1, 1), seed=0)
+    train = split["train"]
+    size = (24, 32)
+    with Loader(ds, LoaderConfig(batch_size=2, action_horizon=3, image_size=size), episodes=train) as loader:
+        stats = loader.norm_stats
+    for key in (OBS_STATE, ACTION):
+        values = np.concatenate([ds.episode_columns(e)[key] for e in train]).astype(np.float64)
+        np.testing.assert_allclose(stats[key]["mean"], values.mean(0), rtol=1e-6)
+        np.testing.assert_allclose(stats[key]["std"], values.std(0), rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(stats[key]["min"], values.min(0))
+        np.testing.assert_array_equal(stats[key]["max"], values.max(0))
+    for key in ds.camera_keys:
+        pixels = np.concatenate(
+            [np.stack(list(ds.iter_episode_frames(e, key, size=size))) for e in train]
+        ).reshape(-1, 3) / 255.0
+        np.testing.assert_allclose(stats[key]["mean"].ravel(), pixels.mean(0), rtol=1e-6)
+        # LeRobot's std comes from the float32 mean of squares: ~1e-4 off for a channel of small spread.
+        np.testing.assert_allclose(stats[key]["std"].ravel(), pixels.std(0), rtol=1e-5, atol=3e-4)
+        np.testing.assert_allclose(stats[key]["min"].ravel(), pixels.min(0))
+        np.testing.assert_allclose(stats[key]["max"].ravel(), pixels.max(0))
+
+
+def test_train_and_val_loaders_of_a_split_never_share_an_episode(tiny_v3, tmp_path):
+    ds = open_dataset(tiny_v3)
+    split = split_episodes(ds.episode_indices, (1, 1, 1), seed=1)
+    config = LoaderConfig(batch_size=2, action_horizon=4, drop_last=False, cache_dir=str(tmp_path))
+    episodes_seen = {}
+    for name in ("train", "val"):
+        with Loader(ds, config, episodes=split[name]) as loader:
+            batches = collect(loader)
+            episodes_seen[name] = {int(e) for b in batches for e in b["episode_index"]}
+            assert sum(len(b["frame_index"]) for b in batches) == ds.episode_length(int(split[name][0]))
+    assert episodes_seen == {"train": {int(split["train"][0])}, "val": {int(split["val"][0])}}

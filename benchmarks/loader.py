@@ -1,0 +1,255 @@
+"""Loader speed: PyAV's raw decode rate vs the loader's first pass, and cached batches/s, in one run.
+
+    python benchmarks/loader.py                      # small synthetic study-layout dataset (about 1-2 min, 2 cores)
+    python benchmarks/loader.py --study              # 50 episodes x 337 frames, as in the study
+    python benchmarks/loader.py --root DATASET_DIR   # an existing LeRobot dataset
+
+The dataset (generated unless ``--root``) has the study's layout: two cameras at 480x640 (AV1, as LeRobot
+records), 10 fps, 6-D state and action. Measured, all in this process:
+
+- raw: every mp4 of the dataset decoded start to end with plain ``container.decode`` and
+  ``frame.to_ndarray(format="rgb24")`` (the stream threaded as the reader threads it), the files spread over the
+  same number of threads as the loader's decode workers, and in a single thread;
+- first pass: ``Loader`` construction until every frame of every camera is in its cache (one sequential decode
+  per episode and camera, resized while decoding), at ``--image-size`` and at native size;
+- cached: batches/s of batch 8, action horizon 100, both cameras, iterating (with prefetch) from the full cache.
+
+Prints one JSON line with every figure, the thread counts, wall times, the dataset size and the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import av
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from jaxact.data import open_dataset  # noqa: E402
+from jaxact.data.loader import Loader, LoaderConfig  # noqa: E402
+from jaxact.features import ACTION, CAMERA_TOP, CAMERA_WRIST, OBS_STATE  # noqa: E402
+
+STUDY_EPISODES = 50
+STUDY_FRAMES_PER_EPISODE = 337
+STUDY_HW = (480, 640)
+FPS = 10
+
+
+# ------------------------------------------------------------------------------------------ synthetic dataset
+
+
+def _scene_frames(rng: np.random.Generator, num_frames: int, hw: tuple[int, int], camera: int) -> np.ndarray:
+    """(T, H, W, 3) uint8: a textured static background with two moving objects and sensor noise.
+
+    Texture and noise keep the encoded stream (and so the decode cost) closer to a camera's than flat colour.
+    """
+    h, w = hw
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    coarse = rng.uniform(0, 1, (h // 16 + 2, w // 16 + 2, 3)).astype(np.float32)
+    texture = np.kron(coarse, np.ones((16, 16, 1), np.float32))[:h, :w]
+    background = 60 + 80 * texture + 40 * np.sin(xx / (23 + 7 * camera))[..., None] * np.cos(yy / 31)[..., None]
+    frames = np.empty((num_frames, h, w, 3), np.uint8)
+    for t in range(num_frames):
+        image = background.copy()
+        cx = int((0.2 + 0.6 * (0.5 + 0.5 * np.sin(t / 15.0 + camera))) * w)
+        cy = int((0.3 + 0.4 * (0.5 + 0.5 * np.cos(t / 20.0))) * h)
+        image[max(cy - 40, 0):cy + 40, max(cx - 30, 0):cx + 30] = (220, 40, 40)  # the cube
+        gx = int((0.5 + 0.4 * np.sin(t / 9.0)) * w)
+        image[: h // 2, max(gx - 15, 0):gx + 15] = (90, 90, 100)  # the arm
+        image += rng.normal(0, 3, (h, w, 1)).astype(np.float32)
+        frames[t] = np.clip(image, 0, 255).astype(np.uint8)
+    return frames
+
+
+def make_dataset(root: Path, num_episodes: int, frames_per_episode: int, hw: tuple[int, int], seed: int = 0):
+    """Write a LeRobot v3.0 dataset in the study's layout with jaxact's DatasetWriter."""
+    from jaxact.data import DatasetWriter, so101_features
+
+    rng = np.random.default_rng(seed)
+    features = so101_features({"top": hw, "wrist": hw})
+    with DatasetWriter.create(root, fps=FPS, features=features, robot_type="so101_follower") as writer:
+        for episode in range(num_episodes):
+            top = _scene_frames(rng, frames_per_episode, hw, camera=0)
+            wrist = _scene_frames(rng, frames_per_episode, hw, camera=1)
+            state = np.cumsum(rng.normal(0, 1, (frames_per_episode, 6)), axis=0).astype(np.float32)
+            action = (state + rng.normal(0, 0.5, state.shape)).astype(np.float32)
+            for t in range(frames_per_episode):
+                writer.add_frame(
+                    {OBS_STATE: state[t], ACTION: action[t], CAMERA_TOP: top[t], CAMERA_WRIST: wrist[t]},
+                    task="pick up the red cube and place it in the bin",
+                )
+            writer.save_episode()
+
+
+# ------------------------------------------------------------------------------------------ raw PyAV decode
+
+
+def _decode_file(path: Path) -> int:
+    container = av.open(str(path))
+    try:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"  # as jaxact.data.video opens streams
+        count = 0
+        for frame in container.decode(stream):
+            frame.to_ndarray(format="rgb24")
+            count += 1
+        return count
+    finally:
+        container.close()
+
+
+def raw_decode(paths: list[Path], num_threads: int) -> dict:
+    """Decode every file once, files spread over num_threads threads; frames/s over the wall time."""
+    pending = list(paths)
+    lock = threading.Lock()
+    counts: list[int] = []
+    errors: list[BaseException] = []
+
+    def worker():
+        while True:
+            with lock:
+                if not pending:
+                    return
+                path = pending.pop(0)
+            try:
+                counts.append(_decode_file(path))
+            except BaseException as error:  # re-raised below
+                errors.append(error)
+                return
+
+    threads = [threading.Thread(target=worker) for _ in range(min(num_threads, len(paths)))]
+    start = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    wall_s = time.perf_counter() - start
+    if errors:
+        raise errors[0]
+    frames = sum(counts)
+    return {"frames": frames, "wall_s": wall_s, "fps": frames / wall_s, "threads": len(threads)}
+
+
+# ------------------------------------------------------------------------------------------ loader
+
+
+def first_pass(ds, config: LoaderConfig) -> tuple[Loader, dict]:
+    start = time.perf_counter()
+    loader = Loader(ds, config)
+    loader.wait_until_cached()
+    wall_s = time.perf_counter() - start
+    frames = loader.num_cached_frames
+    return loader, {"frames": frames, "wall_s": wall_s, "fps": frames / wall_s, "cache_mb": loader.cache_mb}
+
+
+def cached_batches(loader: Loader, num_batches: int) -> dict:
+    iterator = iter(loader)
+    next(iterator)  # starts the prefetch threads
+    start = time.perf_counter()
+    for _ in range(num_batches):
+        batch = next(iterator)
+    wall_s = time.perf_counter() - start
+    iterator.close()
+    shapes = {key: list(value.shape) for key, value in batch.items()}
+    return {"batches": num_batches, "wall_s": wall_s, "batches_per_s": num_batches / wall_s, "shapes": shapes}
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH, e.g. 224x224, got {text!r}") from None
+    return h, w
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--root", type=Path, help="an existing LeRobot dataset (default: generate one)")
+    parser.add_argument("--episodes", type=int, default=4)
+    parser.add_argument("--frames-per-episode", type=int, default=60)
+    parser.add_argument("--study", action="store_true", help="50 episodes x 337 frames, as in the study")
+    parser.add_argument("--image-size", type=parse_size, default=(224, 224))
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--action-horizon", type=int, default=100)
+    parser.add_argument("--batches", type=int, default=300, help="cached batches timed per image size")
+    parser.add_argument("--decode-workers", type=int, default=os.cpu_count())
+    parser.add_argument("--batch-workers", type=int, default=2)
+    parser.add_argument("--prefetch", type=int, default=4)
+    parser.add_argument("--cache-dir", help="memory-mapped cache files here instead of RAM")
+    parser.add_argument("--skip-native", action="store_true", help="skip the native-size loader passes")
+    parser.add_argument("--keep", type=Path, help="keep the generated dataset in this folder")
+    args = parser.parse_args(argv)
+    if args.study:
+        args.episodes, args.frames_per_episode = STUDY_EPISODES, STUDY_FRAMES_PER_EPISODE
+
+    scratch = None
+    generate_s = None
+    if args.root is None:
+        root = args.keep if args.keep is not None else Path(tempfile.mkdtemp(prefix="jaxact-loader-bench-")) / "ds"
+        scratch = None if args.keep is not None else root.parent
+        start = time.perf_counter()
+        make_dataset(root, args.episodes, args.frames_per_episode, STUDY_HW)
+        generate_s = time.perf_counter() - start
+    else:
+        root = args.root
+    try:
+        ds = open_dataset(root)
+        videos = sorted((Path(root) / "videos").rglob("*.mp4"))
+        if not videos:
+            raise SystemExit(f"{root}: no mp4 files under videos/ (the benchmark measures video decoding)")
+        raw = raw_decode(videos, args.decode_workers)
+        raw_1 = raw_decode(videos, 1)
+
+        def config(image_size):
+            return LoaderConfig(
+                batch_size=args.batch_size, action_horizon=args.action_horizon, image_size=image_size,
+                seed=0, repeat=True, prefetch=args.prefetch, num_batch_workers=args.batch_workers,
+                num_decode_workers=args.decode_workers, cache_budget_mb=1e9, cache_dir=args.cache_dir,
+            )
+
+        results = {}
+        sizes = [("resized", args.image_size)] + ([] if args.skip_native else [("native", None)])
+        for name, size in sizes:
+            loader, first = first_pass(ds, config(size))
+            with loader:
+                cached = cached_batches(loader, args.batches)
+            results[name] = {"image_size": list(size) if size else None, "first_pass": first, "cached": cached}
+
+        report = {
+            "benchmark": "loader",
+            "dataset": {
+                "root": str(root), "generated": args.root is None, "generate_s": generate_s,
+                "episodes": int(ds.num_episodes), "frames": int(ds.num_frames), "cameras": list(ds.camera_keys),
+                "fps": ds.fps, "video_files": len(videos),
+                "video_mb": round(sum(p.stat().st_size for p in videos) / 2**20, 2),
+            },
+            "host": {"cpu_count": os.cpu_count(), "python": platform.python_version(), "pyav": av.__version__,
+                     "numpy": np.__version__},
+            "threads": {"decode_workers": args.decode_workers, "batch_workers": args.batch_workers,
+                        "prefetch": args.prefetch, "raw_decode_threads": raw["threads"]},
+            "batch_size": args.batch_size, "action_horizon": args.action_horizon,
+            "raw_decode": raw, "raw_decode_1_thread": raw_1,
+            **results,
+            "ratios": {
+                f"{name}_first_pass_over_raw": results[name]["first_pass"]["fps"] / raw["fps"] for name in results
+            },
+        }
+        print(json.dumps(report))
+        return report
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
