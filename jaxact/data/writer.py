@@ -50,6 +50,10 @@ from jaxact.data import stats as stats_lib
 from jaxact.data.errors import DatasetError
 from jaxact.features import ACTION, DEFAULT_FEATURE_KEYS, IMAGE_PREFIX, OBS_STATE, SO101_MOTOR_FEATURE_NAMES
 
+# libsvtav1 prints its configuration banner to stderr for every encoder it opens; keep errors only unless the
+# user asked for more.
+os.environ.setdefault("SVT_LOG", "1")
+
 CODEBASE_VERSION = "v3.0"
 DEFAULT_CHUNK_SIZE = 1000
 DEFAULT_DATA_FILE_SIZE_IN_MB = 100
