@@ -358,7 +358,7 @@ class LeRobotDataset:
         parts: dict[str, list] = {name: [] for name in required}
         parts["tasks"] = []
         parts["_file"] = []
-        self._episode_stats_rows: list[tuple[Path, pa.Table]] = []
+        self._episode_stats_rows: list[tuple[Path, pq.ParquetFile]] = []
         for path in files:
             parquet = _parquet_file(path, "episode metadata")
             names = parquet.schema_arrow.names

@@ -58,9 +58,9 @@ def _open(path: Path):
     if not container.streams.video:
         container.close()
         raise DatasetError(f"{path}: has no video stream (is it truncated?); expected one video stream")
-    stream = container.streams.video[0]
-    stream.thread_type = "AUTO"
-    return container, stream
+    # FFmpeg's default threading (slice threads; libdav1d picks its own) measured faster than frame threading
+    # here for both the one-frame random access and the sequential decode.
+    return container, container.streams.video[0]
 
 
 class ContainerCache:
@@ -276,7 +276,7 @@ def decode_frames_at(
         container, stream, path, query_s[order], tolerance_s, episode_index, sorted_frames
     ):
         out[int(order[position])] = _to_rgb(frame, size)
-    return np.stack(out)
+    return out[0][np.newaxis] if len(out) == 1 else np.stack(out)
 
 
 def decode_image_bytes(

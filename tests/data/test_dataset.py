@@ -318,3 +318,31 @@ def test_resize_to_native_size_is_the_native_frame(tiny_v3):
     native = list(ds.iter_episode_frames(0, TOP))
     same = list(ds.iter_episode_frames(0, TOP, size=(HEIGHT, WIDTH)))
     np.testing.assert_array_equal(np.stack(native), np.stack(same))
+
+
+def test_v20_layout_reads_stats_json(v21_copy):
+    """v2.0: the v2.1 layout without episodes_stats.jsonl; its stats come from meta/stats.json."""
+    info_path = v21_copy / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["codebase_version"] = "v2.0"
+    info_path.write_text(json.dumps(info))
+    (v21_copy / "meta" / "episodes_stats.jsonl").unlink()
+    (v21_copy / "meta" / "stats.json").write_text(json.dumps({"action": {"mean": [0.5] * 6, "std": [1.0] * 6}}))
+    ds = open_dataset(v21_copy)
+    assert ds.version == "v2.0" and ds.num_frames == sum(LENGTHS)
+    np.testing.assert_array_equal(ds.stats["action"]["mean"], [0.5] * 6)
+    assert nearest_code(ds.get(8)[WRIST]) == (1, 2)
+
+
+def test_get_from_several_threads(tiny_v3):
+    """Each thread decodes through its own open containers, so concurrent random access gives the same items."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    ds = open_dataset(tiny_v3)
+    expected = [ds.get(i)[WRIST] for i in range(ds.num_frames)]
+    order = list(range(ds.num_frames)) * 4
+    with ThreadPoolExecutor(4) as pool:
+        frames = list(pool.map(lambda i: ds.get(i)[WRIST], order))
+    for index, frame in zip(order, frames):
+        np.testing.assert_array_equal(frame, expected[index])
+    ds.close()
