@@ -455,7 +455,8 @@ class ACT(nn.Module):
     train: bool) -> (actions (B, S, A) normalised, mu (B, L) or None, log_sigma_x2 (B, L) or None).
 
     The VAE encoder runs only when ``train and use_vae and action is not None`` (LeRobot's ``self.training``);
-    otherwise the latent is 0. Randomness: rng streams ``"dropout"`` and ``"latent"`` (the reparameterisation).
+    otherwise the latent is 0. Randomness: rng streams ``"dropout"`` and ``"latent"`` (the reparameterisation
+    noise epsilon, (B, L); ``latent_noise`` replaces it, e.g. to replay a reference run).
     """
 
     config: ACTConfig
@@ -487,7 +488,8 @@ class ACT(nn.Module):
         self.decoder_pos_embed = nn.Embed(c.chunk_size, d, embedding_init=nn.initializers.normal(1.0), dtype=dtype)
         self.action_head = _dense(c.action_dim, d, None, dtype)
 
-    def __call__(self, state, images=(), env_state=None, action=None, action_is_pad=None, train: bool = False):
+    def __call__(self, state, images=(), env_state=None, action=None, action_is_pad=None, train: bool = False,
+                 latent_noise=None):
         c = self.config
         dtype = c.dtype
         deterministic = not train
@@ -512,7 +514,8 @@ class ACT(nn.Module):
             cls_out = self.vae_encoder(tokens, pos, key_mask, deterministic)[:, 0]
             latent_params = self.vae_encoder_latent_output_proj(cls_out).astype(jnp.float32)
             mu, log_sigma_x2 = latent_params[:, : c.latent_dim], latent_params[:, c.latent_dim :]
-            noise = jax.random.normal(self.make_rng("latent"), mu.shape, jnp.float32)
+            noise = (jax.random.normal(self.make_rng("latent"), mu.shape, jnp.float32) if latent_noise is None
+                     else jnp.asarray(latent_noise, jnp.float32))
             latent = mu + jnp.exp(log_sigma_x2 / 2) * noise
         else:
             latent = jnp.zeros((batch, c.latent_dim), jnp.float32)
@@ -670,7 +673,7 @@ def _device_stats(norm_stats: Mapping | None) -> dict | None:
 
 
 def act_apply(params, constants, config: ACTConfig, state, images, env_state=None, action=None, action_is_pad=None,
-              train: bool = False, rng: jax.Array | None = None):
+              train: bool = False, rng: jax.Array | None = None, latent_noise=None):
     """Run :class:`ACT` on normalised inputs; ``rng`` is required when ``train``."""
     rngs = {}
     if train:
@@ -679,11 +682,11 @@ def act_apply(params, constants, config: ACTConfig, state, images, env_state=Non
         dropout_rng, latent_rng = jax.random.split(rng)
         rngs = {"dropout": dropout_rng, "latent": latent_rng}
     return ACT(config).apply({"params": params, CONSTANTS: constants}, state, images, env_state, action,
-                             action_is_pad, train=train, rngs=rngs)
+                             action_is_pad, train=train, latent_noise=latent_noise, rngs=rngs)
 
 
 def act_loss(params, batch: Mapping[str, Any], rng: jax.Array, config: ACTConfig, train: bool = True, *,
-             constants, norm_stats, l1_reduction: str | None = None):
+             constants, norm_stats, l1_reduction: str | None = None, latent_noise=None):
     """(loss, metrics) of a raw-unit batch, as LeRobot's ``ACTPolicy.forward``.
 
     batch: ``observation.state`` (B, Ds), ``observation.images.<cam>`` (B, H, W, 3) uint8 or [0, 1] float,
@@ -691,7 +694,7 @@ def act_loss(params, batch: Mapping[str, Any], rng: jax.Array, config: ACTConfig
     L1 over valid (non-padded) elements (``l1_reduction="valid"``, LeRobot >= 0.6: sum / max(1, A * #valid)) or
     the mean over all B*S*A (``"mean"``, <= 0.5); plus ``kl_weight`` * KL (summed over the latent, averaged over
     the batch) when the VAE ran (``train and use_vae``). metrics: ``l1_loss``, ``loss`` and, with the VAE,
-    ``kld_loss``. ``params`` is the trainable tree only, so ``jax.grad(act_loss, has_aux=True)`` gives its grads.
+    ``kld_loss``. ``latent_noise`` (B, L) replaces the epsilon drawn from ``rng`` (to replay a reference run). ``params`` is the trainable tree only, so ``jax.grad(act_loss, has_aux=True)`` gives its grads.
     """
     reduction = l1_reduction or config.l1_reduction
     if reduction not in ("valid", "mean"):
@@ -704,7 +707,7 @@ def act_loss(params, batch: Mapping[str, Any], rng: jax.Array, config: ACTConfig
                          f"(B, {config.chunk_size}, {config.action_dim})")
     is_pad = jnp.asarray(batch[ACTION_IS_PAD], bool) if ACTION_IS_PAD in batch else jnp.zeros(target.shape[:2], bool)
     predicted, mu, log_sigma_x2 = act_apply(params, constants, config, state, images, env, target, is_pad,
-                                            train=train, rng=rng)
+                                            train=train, rng=rng, latent_noise=latent_noise)
     valid = (~is_pad)[..., None].astype(jnp.float32)
     error = jnp.abs(target - predicted) * valid
     if reduction == "valid":
