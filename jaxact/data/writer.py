@@ -10,20 +10,24 @@ root/videos/<video_key>/chunk-000/file-000.mp4        episodes concatenated (str
 ```
 
 Frames are buffered per episode: numeric values in memory, camera frames as raw RGB in a staging file under
-``root/.staging`` (so ``add_frame`` stays cheap). ``save_episode`` encodes each camera's frames into a
-temporary mp4 (libsvtav1 ``g=2 crf=30 preset=12 svtav1-params=fast-decode=0``, or libx264 / libx265 with
-``g=2 crf=30``, ``yuv420p``, ``rate=fps``), appends it to the camera's current mp4 by a packet copy whose
-offset is the exact tick count of the file so far, rewrites the episode's data parquet and the episodes
-parquet, then ``tasks.parquet``, ``stats.json`` and finally ``info.json``. Every file is written to a
-temporary name beside its target and renamed over it, and nothing already saved is ever opened for writing
-in place: a crash during recording leaves the episodes saved before it readable.
+``root/.staging`` (so ``add_frame`` stays cheap), plus each frame strided for the image statistics.
+``save_episode`` encodes each camera's frames into a temporary mp4 (libsvtav1 ``g=2 crf=30 preset=12
+svtav1-params=fast-decode=0``, or libx264 / libx265 with ``g=2 crf=30``; ``yuv420p``, ``rate=fps``), appends it to
+a copy of the camera's current mp4 by a packet copy whose offset is the exact tick count of the file so far
+(or starts the next file past ``video_files_size_in_mb``), and writes the new data parquet, episodes parquet,
+``tasks.parquet``, ``stats.json`` and ``info.json`` under temporary names beside their targets. Only when all of
+them are complete are they renamed into place, ``info.json`` last. A failure before that leaves the dataset as
+it was (the episode stays buffered for a retry); a crash at any point leaves the episodes saved before it
+readable, since no saved file is ever opened for writing in place.
 
 Differences from lerobot 0.6.1's own writer, all invisible to its reader: files are rewritten whole at each
 ``save_episode`` instead of kept open (``ParquetWriter`` left open means an unreadable file after a crash);
 tasks new in an episode get indices in order of first appearance (lerobot: ``list(set(tasks))`` order); the
 ``tasks`` column lists an episode's tasks in that order too; ``stats.json`` lists features in feature order
 (lerobot: set order after the first episode); every per-episode statistic except ``count`` is stored as
-double (lerobot stores integer min/max of a one-frame episode as int64).
+double (lerobot stores integer min/max of a one-frame episode as int64); episodes are appended to an mp4 by
+jaxact's own packet copy with exact tick offsets (lerobot: FFmpeg's concat demuxer, the same pts here), and
+every mp4 is written with ``movflags=faststart``.
 """
 
 from __future__ import annotations
@@ -247,7 +251,12 @@ class VideoEncoding:
 
 
 def encode_video(frames: np.ndarray, path: Path, fps: int, encoding: VideoEncoding) -> None:
-    """Encode (T, H, W, 3) uint8 RGB frames to an mp4 at ``path`` (PyAV numbers the frames; rate = fps)."""
+    """Encode (T, H, W, 3) uint8 RGB frames to an mp4 at ``path`` (PyAV numbers the frames; rate = fps).
+
+    SVT-AV1 prints a banner and routine warnings on every encoder it opens; unless ``SVT_LOG`` is set, only its
+    errors are shown.
+    """
+    os.environ.setdefault("SVT_LOG", "1")
     with av.open(str(path), mode="w", format="mp4", options={"movflags": "faststart"}) as container:
         stream = container.add_stream(encoding.encoder_name, rate=fps, options=encoding.codec_options())
         stream.pix_fmt = encoding.pix_fmt
@@ -342,9 +351,9 @@ def probe_video_info(path: Path, encoding: VideoEncoding) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------------------
 
 
-def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` on a temporary path beside ``path`` (not matching ``*.parquet``/``*.mp4``), then
-    rename it over ``path``."""
+def _stage(path: Path, write: Callable[[Path], None]) -> tuple[Path, Path]:
+    """Call ``write(tmp)`` on a new temporary file beside ``path`` (named ``.<name>.*.tmp``, so that no
+    ``*.parquet`` / ``*.mp4`` glob sees it); returns ``(tmp, path)`` for the caller to rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -352,10 +361,22 @@ def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
     try:
         write(tmp)
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    return tmp, path
+
+
+def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
+    """Write ``path`` through a temporary file renamed over it."""
+    tmp, final = _stage(path, write)
+    os.replace(tmp, final)
+
+
+def _dump_json(path: Path, payload) -> None:
+    """lerobot's ``write_json``: ``json.dump(indent=4, ensure_ascii=False)``, UTF-8."""
+    with open(path, "w", encoding="utf-8") as handle:
+        json.dump(payload, handle, indent=4, ensure_ascii=False)
 
 
 def _next_chunk_file(chunk_index: int, file_index: int, chunks_size: int) -> tuple[int, int]:
@@ -568,8 +589,8 @@ class DatasetWriter:
         self._meta_schema: pa.Schema | None = None
         # Per camera: current mp4 (chunk, file) and where it ends (seconds, exact).
         self._video_file: dict[str, tuple[int, int]] = {}
-        self._video_end_s: dict[str, Fraction] = {}
         self._finalized = False
+        self._failure: str | None = None  # why a save_episode failed half-way, if one did
         self._reset_episode_buffer()
 
     # ---- properties --------------------------------------------------------------------------------------
@@ -609,12 +630,18 @@ class DatasetWriter:
 
     # ---- recording ---------------------------------------------------------------------------------------
 
-    def _reset_episode_buffer(self) -> None:
+    def _reset_episode_buffer(self, delete_staging: bool = False) -> None:
+        for camera in getattr(self, "_cameras", {}).values():
+            camera.handle.close()
+            if delete_staging:
+                camera.staging_path.unlink(missing_ok=True)
         self._frame_values: dict[str, list[np.ndarray]] = {k: [] for k in self._numeric_user_keys}
         self._frame_tasks: list[str] = []
         self._cameras: dict[str, _CameraBuffer] = {}
 
     def _check_open(self) -> None:
+        if self._failure is not None:
+            raise DatasetError(self._failure)
         if self._finalized:
             raise DatasetError(f"the writer of {self._root} is finalized; create a new one to record more")
 
@@ -693,13 +720,16 @@ class DatasetWriter:
 
     def discard_episode(self) -> None:
         """Drop the frames added since the last :meth:`save_episode`."""
-        for camera in self._cameras.values():
-            camera.handle.close()
-            camera.staging_path.unlink(missing_ok=True)
-        self._reset_episode_buffer()
+        self._reset_episode_buffer(delete_staging=True)
 
     def save_episode(self) -> int:
-        """Write the episode being recorded; returns its ``episode_index``."""
+        """Write the episode being recorded; returns its ``episode_index``.
+
+        Every new or changed file is first written under a temporary name; only when all of them are complete
+        are they renamed into place (videos, data, tasks, episodes, stats.json, info.json last). If anything
+        fails before that, nothing in the dataset has changed and the episode stays buffered: call
+        ``save_episode()`` again or ``discard_episode()``.
+        """
         self._check_open()
         length = len(self._frame_tasks)
         if length == 0:
@@ -714,8 +744,7 @@ class DatasetWriter:
             tasks.setdefault(task, len(tasks))
 
         columns: dict[str, np.ndarray] = {k: np.stack(v) for k, v in self._frame_values.items()}
-        timestamps_s = np.arange(length) / self._fps  # float64, as LeRobot's frame_index / fps
-        columns["timestamp"] = timestamps_s
+        columns["timestamp"] = np.arange(length) / self._fps  # float64, as LeRobot's frame_index / fps
         columns["frame_index"] = np.arange(length, dtype=np.int64)
         columns["episode_index"] = np.full(length, episode_index, dtype=np.int64)
         columns["index"] = np.arange(from_index, from_index + length, dtype=np.int64)
@@ -734,34 +763,156 @@ class DatasetWriter:
                     values = values.reshape(length)  # shape-(1,) features are scalar columns
                 episode_stats[key] = stats_lib.numeric_stats(values)
 
-        row: dict[str, Any] = {"episode_index": episode_index, "tasks": episode_tasks, "length": length}
-        row.update(self._save_episode_data(columns, length, from_index))
-        for key, metadata in self._save_episode_videos(episode_index).items():
-            row.update(metadata)
-        for feature, feature_stats in episode_stats.items():
-            for name, value in feature_stats.items():
-                row[f"stats/{feature}/{name}"] = value
-        self._save_episode_metadata(row, length)
+        staged: list[tuple[Path, Path]] = []  # (temporary file, final path), in rename order
+        state: dict[str, Any] = {}  # writer state to adopt once the staged files are in place
+        encoded: dict[str, Path] = {}
+        try:
+            encoded = self._encode_episode_videos(episode_index)
+            for staged_video in self._stage_episode_videos(episode_index, encoded, state):
+                staged.append(staged_video)
+            data_columns, data_stage = self._stage_episode_data(columns, length, from_index, state)
+            staged.append(data_stage)
+            row: dict[str, Any] = {"episode_index": episode_index, "tasks": episode_tasks, "length": length,
+                                   **data_columns, **state["video_columns"]}
+            for feature, feature_stats in episode_stats.items():
+                for name, value in feature_stats.items():
+                    row[f"stats/{feature}/{name}"] = value
+            if len(tasks) != len(self._tasks):
+                table = _tasks_table(list(tasks))
+                staged.append(_stage(self._root / TASKS_PATH, lambda tmp: pq.write_table(table, tmp)))
+            staged.append(self._stage_episode_metadata(row, state))
+            new_stats = episode_stats if self._stats is None else stats_lib.aggregate_stats([self._stats, episode_stats])
+            staged.append(_stage(self._root / STATS_PATH,
+                                 lambda tmp: _dump_json(tmp, stats_lib.stats_to_json(new_stats))))
+            info = deepcopy(self._info)
+            info["features"] = state.get("features", info["features"])
+            info["total_episodes"] = episode_index + 1
+            info["total_frames"] = from_index + length
+            info["total_tasks"] = len(tasks)
+            info["splits"] = {"train": f"0:{episode_index + 1}"}
+            staged.append(_stage(self._root / INFO_PATH, lambda tmp: _dump_json(tmp, info)))
+        except BaseException as error:
+            for tmp, _ in staged:
+                tmp.unlink(missing_ok=True)
+            for path in encoded.values():
+                path.unlink(missing_ok=True)
+            if isinstance(error, DatasetError):
+                raise
+            raise DatasetError(
+                f"save_episode of episode {episode_index} failed before anything in {self._root} changed ({error!r});"
+                " the episode is still buffered: call save_episode() again or discard_episode()"
+            ) from error
 
-        if len(tasks) != len(self._tasks):
-            _write_atomically(self._root / TASKS_PATH, lambda tmp: pq.write_table(_tasks_table(list(tasks)), tmp))
+        try:
+            for tmp, final in staged:
+                final.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(tmp, final)
+        except BaseException as error:
+            self._failure = (
+                f"save_episode of episode {episode_index} failed while renaming its files into {self._root} "
+                f"({error!r}); this writer accepts nothing more"
+            )
+            raise DatasetError(self._failure) from error
+        for path in encoded.values():
+            path.unlink(missing_ok=True)
+
+        # Everything is on disk: adopt the new state.
+        self._info = info
+        self._features = info["features"]
         self._tasks = tasks
-        self._stats = episode_stats if self._stats is None else stats_lib.aggregate_stats([self._stats, episode_stats])
-        stats_lib.write_json_atomic(self._root / STATS_PATH, stats_lib.stats_to_json(self._stats))
-
-        self._num_episodes += 1
-        self._total_frames += length
-        self._info["total_episodes"] = self._num_episodes
-        self._info["total_frames"] = self._total_frames
-        self._info["total_tasks"] = len(self._tasks)
-        self._info["splits"] = {"train": f"0:{self._num_episodes}"}
-        self._write_info()
-        self._reset_episode_buffer()
+        self._stats = new_stats
+        self._num_episodes = episode_index + 1
+        self._total_frames = from_index + length
+        self._data_file, self._data_tables, self._data_file_frames = state["data"]
+        self._meta_file, self._meta_rows, self._meta_schema = state["meta"]
+        self._video_file.update(state["video_files"])
+        self._reset_episode_buffer(delete_staging=True)
         return episode_index
 
-    # ---- episode parts -----------------------------------------------------------------------------------
+    # ---- episode parts (each stages files and returns the state to adopt once they are renamed) ------------
 
-    def _save_episode_data(self, columns: dict[str, np.ndarray], length: int, from_index: int) -> dict[str, int]:
+    def _encode_episode_videos(self, episode_index: int) -> dict[str, Path]:
+        """Encode each camera's staged frames into a temporary mp4 under the staging folder."""
+        if not self._video_keys:
+            return {}
+        staging = self._root / STAGING_DIR
+        encoded = {key: staging / f"episode-{episode_index:06d}.{key}.mp4" for key in self._video_keys}
+
+        def encode(key: str) -> None:
+            camera = self._cameras[key]
+            camera.handle.flush()
+            height, width, _ = self._features[key]["shape"]
+            frames = np.memmap(camera.staging_path, dtype=np.uint8, mode="r",
+                               shape=(camera.num_frames, height, width, 3))
+            try:
+                encode_video(frames, encoded[key], self._fps, self._encoding)
+            finally:
+                del frames
+
+        try:
+            with ThreadPoolExecutor(max_workers=len(self._video_keys)) as pool:
+                for future in [pool.submit(encode, key) for key in self._video_keys]:
+                    future.result()
+        except Exception as error:
+            for path in encoded.values():
+                path.unlink(missing_ok=True)
+            raise DatasetError(
+                f"encoding episode {episode_index} with {self._encoding.encoder_name} failed ({error}); nothing in "
+                f"{self._root} changed and the episode is still buffered: call save_episode() again or "
+                "discard_episode()"
+            ) from error
+        return encoded
+
+    def _stage_episode_videos(self, episode_index: int, encoded: dict[str, Path], state: dict):
+        """Per camera: the episode mp4 becomes a new file, or is appended to a copy of the current one.
+
+        Yields (temporary file, final path); puts the episode's ``videos/*`` columns in ``state["video_columns"]``, the
+        new current files in ``state["video_files"]`` and, for episode 0, the features with each camera's
+        probed ``info`` in ``state["features"]``.
+        """
+        state["video_columns"], state["video_files"] = {}, {}
+        features = deepcopy(self._features)
+        for key in self._video_keys:
+            episode_mp4 = encoded[key]
+            span = _stream_span(episode_mp4)
+            duration_s = span.duration_ticks * span.time_base
+            current = self._video_file.get(key)
+            if current is None:
+                target = (0, 0)
+            else:
+                current_path = self._root / VIDEO_PATH.format(video_key=key, chunk_index=current[0],
+                                                              file_index=current[1])
+                too_big = _size_mb(current_path) + _size_mb(episode_mp4) >= self._info["video_files_size_in_mb"]
+                target = _next_chunk_file(*current, self._info["chunks_size"]) if too_big else current
+            path = self._root / VIDEO_PATH.format(video_key=key, chunk_index=target[0], file_index=target[1])
+            if target == current:
+                appended: dict[str, Fraction] = {}
+
+                def write(tmp: Path, existing: Path = path, episode: Path = episode_mp4) -> None:
+                    appended["start_s"] = append_video(existing, episode, tmp)
+
+                staged = _stage(path, write)
+                start_s = appended["start_s"]
+            else:
+                os.chmod(episode_mp4, 0o644)
+                staged = (episode_mp4, path)
+                start_s = Fraction(0)
+            if episode_index == 0:
+                info = probe_video_info(staged[0], self._encoding)
+                features[key]["info"] = {**(features[key].get("info") or {}), **info}
+            state["video_files"][key] = target
+            state["video_columns"].update({
+                f"videos/{key}/chunk_index": target[0],
+                f"videos/{key}/file_index": target[1],
+                f"videos/{key}/from_timestamp": float(start_s),
+                f"videos/{key}/to_timestamp": float(start_s + duration_s),
+            })
+            yield staged
+        if episode_index == 0:
+            state["features"] = features
+
+    def _stage_episode_data(self, columns: dict[str, np.ndarray], length: int, from_index: int, state: dict):
+        """The data parquet with the episode as one more row group (or a new file past the size cap)."""
         arrays = []
         for key in self._data_keys:
             spec = self._features[key]
@@ -773,119 +924,47 @@ class DatasetWriter:
                                                                 type=self._data_schema.field(key).type))
         table = pa.Table.from_arrays(arrays, schema=self._data_schema)
 
-        cap_mb = self._info["data_files_size_in_mb"]
-        if self._data_file is None:
-            self._data_file = (0, 0)
+        data_file, tables, file_frames = self._data_file, self._data_tables, self._data_file_frames
+        if data_file is None:
+            data_file = (0, 0)
         else:
-            path = self._root / DATA_PATH.format(chunk_index=self._data_file[0], file_index=self._data_file[1])
+            path = self._root / DATA_PATH.format(chunk_index=data_file[0], file_index=data_file[1])
             size_mb = _size_mb(path)
-            per_frame_mb = size_mb / self._data_file_frames if self._data_file_frames else 0.0
-            if size_mb + per_frame_mb * length >= cap_mb:
-                self._data_file = _next_chunk_file(*self._data_file, self._info["chunks_size"])
-                self._data_tables = []
-                self._data_file_frames = 0
-        chunk_index, file_index = self._data_file
-        tables = [*self._data_tables, table]
+            per_frame_mb = size_mb / file_frames if file_frames else 0.0
+            if size_mb + per_frame_mb * length >= self._info["data_files_size_in_mb"]:
+                data_file, tables, file_frames = _next_chunk_file(*data_file, self._info["chunks_size"]), [], 0
+        tables = [*tables, table]
 
         def write(tmp: Path) -> None:
             with pq.ParquetWriter(tmp, self._data_schema, compression="snappy", use_dictionary=True) as writer:
                 for episode_table in tables:  # one row group per episode
                     writer.write_table(episode_table)
 
-        _write_atomically(self._root / DATA_PATH.format(chunk_index=chunk_index, file_index=file_index), write)
-        self._data_tables = tables
-        self._data_file_frames += length
-        return {
-            "data/chunk_index": chunk_index,
-            "data/file_index": file_index,
+        staged = _stage(self._root / DATA_PATH.format(chunk_index=data_file[0], file_index=data_file[1]), write)
+        state["data"] = (data_file, tables, file_frames + length)
+        row = {
+            "data/chunk_index": data_file[0],
+            "data/file_index": data_file[1],
             "dataset_from_index": from_index,
             "dataset_to_index": from_index + length,
         }
+        return row, staged
 
-    def _save_episode_videos(self, episode_index: int) -> dict[str, dict[str, Any]]:
-        if not self._video_keys:
-            return {}
-        staging = self._root / STAGING_DIR
-        encoded: dict[str, Path] = {}
-        for key in self._video_keys:
-            camera = self._cameras[key]
-            camera.handle.close()
-            encoded[key] = staging / f"episode-{episode_index:06d}.{key}.mp4"
-
-        def encode(key: str) -> None:
-            camera = self._cameras[key]
-            height, width, _ = self._features[key]["shape"]
-            frames = np.memmap(camera.staging_path, dtype=np.uint8, mode="r",
-                               shape=(camera.num_frames, height, width, 3))
-            try:
-                encode_video(frames, encoded[key], self._fps, self._encoding)
-            finally:
-                del frames
-
-        with ThreadPoolExecutor(max_workers=len(self._video_keys)) as pool:
-            for future in [pool.submit(encode, key) for key in self._video_keys]:
-                future.result()
-
-        out: dict[str, dict[str, Any]] = {}
-        for key in self._video_keys:
-            episode_mp4 = encoded[key]
-            span = _stream_span(episode_mp4)
-            duration_s = span.duration_ticks * span.time_base
-            cap_mb = self._info["video_files_size_in_mb"]
-            current = self._video_file.get(key)
-            start_s = Fraction(0)
-            if current is None:
-                target = (0, 0)
-            else:
-                current_path = self._root / VIDEO_PATH.format(video_key=key, chunk_index=current[0],
-                                                              file_index=current[1])
-                if _size_mb(current_path) + _size_mb(episode_mp4) >= cap_mb:
-                    target = _next_chunk_file(*current, self._info["chunks_size"])
-                else:
-                    target = current
-            path = self._root / VIDEO_PATH.format(video_key=key, chunk_index=target[0], file_index=target[1])
-            path.parent.mkdir(parents=True, exist_ok=True)
-            if target == current:
-                appended: dict[str, Fraction] = {}
-
-                def write(tmp: Path, existing: Path = path, episode: Path = episode_mp4) -> None:
-                    appended["start_s"] = append_video(existing, episode, tmp)
-
-                _write_atomically(path, write)
-                start_s = appended["start_s"]
-            else:
-                os.chmod(episode_mp4, 0o644)
-                os.replace(episode_mp4, path)
-            episode_mp4.unlink(missing_ok=True)
-            self._cameras[key].staging_path.unlink(missing_ok=True)
-            self._video_file[key] = target
-            self._video_end_s[key] = start_s + duration_s
-            if episode_index == 0:
-                info = probe_video_info(path, self._encoding)
-                self._features[key]["info"] = {**(self._features[key].get("info") or {}), **info}
-            out[key] = {
-                f"videos/{key}/chunk_index": target[0],
-                f"videos/{key}/file_index": target[1],
-                f"videos/{key}/from_timestamp": float(start_s),
-                f"videos/{key}/to_timestamp": float(start_s + duration_s),
-            }
-        return out
-
-    def _save_episode_metadata(self, row: dict[str, Any], length: int) -> None:
-        cap_mb = self._info["data_files_size_in_mb"]
-        if self._meta_file is None:
-            self._meta_file = (0, 0)
+    def _stage_episode_metadata(self, row: dict[str, Any], state: dict) -> tuple[Path, Path]:
+        """The episodes parquet with one more row (or a new file, see METADATA_BUFFER_SIZE)."""
+        meta_file, rows, schema = self._meta_file, self._meta_rows, self._meta_schema
+        if meta_file is None:
+            meta_file = (0, 0)
         else:
-            path = self._root / EPISODES_PATH.format(chunk_index=self._meta_file[0], file_index=self._meta_file[1])
+            path = self._root / EPISODES_PATH.format(chunk_index=meta_file[0], file_index=meta_file[1])
             size_mb = _size_mb(path)
             # lerobot buffers 10 rows before its first write, so no episodes file holds fewer than 10 rows.
-            if len(self._meta_rows) >= METADATA_BUFFER_SIZE and size_mb + size_mb / len(self._meta_rows) >= cap_mb:
-                self._meta_file = _next_chunk_file(*self._meta_file, self._info["chunks_size"])
-                self._meta_rows = []
-        row["meta/episodes/chunk_index"] = self._meta_file[0]
-        row["meta/episodes/file_index"] = self._meta_file[1]
+            if len(rows) >= METADATA_BUFFER_SIZE and size_mb + size_mb / len(rows) >= self._info["data_files_size_in_mb"]:
+                meta_file, rows = _next_chunk_file(*meta_file, self._info["chunks_size"]), []
+        row["meta/episodes/chunk_index"] = meta_file[0]
+        row["meta/episodes/file_index"] = meta_file[1]
 
-        if self._meta_schema is None:
+        if schema is None:
             fields = []
             for name, value in row.items():
                 if name == "tasks":
@@ -896,22 +975,22 @@ class DatasetWriter:
                     fields.append(pa.field(name, pa.float64()))
                 else:
                     fields.append(pa.field(name, pa.int64()))
-            self._meta_schema = pa.schema(fields)
-        if list(row) != self._meta_schema.names:
+            schema = pa.schema(fields)
+        if list(row) != schema.names:
             raise DatasetError(f"episode {row['episode_index']}: metadata columns changed; expected "
-                               f"{self._meta_schema.names}, got {list(row)}")
-        rows = [*self._meta_rows, row]
+                               f"{schema.names}, got {list(row)}")
+        rows = [*rows, row]
         pydict = {}
-        for name in self._meta_schema.names:
+        for name in schema.names:
             stat = name.rsplit("/", 1)[1] if name.startswith("stats/") else None
             pydict[name] = [_stat_to_python(stat, r[name]) if stat else r[name] for r in rows]
-        table = pa.Table.from_pydict(pydict, schema=self._meta_schema)
-        path = self._root / EPISODES_PATH.format(chunk_index=self._meta_file[0], file_index=self._meta_file[1])
-        _write_atomically(path, lambda tmp: pq.write_table(table, tmp, compression="snappy", use_dictionary=True))
-        self._meta_rows = rows
+        table = pa.Table.from_pydict(pydict, schema=schema)
+        state["meta"] = (meta_file, rows, schema)
+        path = self._root / EPISODES_PATH.format(chunk_index=meta_file[0], file_index=meta_file[1])
+        return _stage(path, lambda tmp: pq.write_table(table, tmp, compression="snappy", use_dictionary=True))
 
     def _write_info(self) -> None:
-        stats_lib.write_json_atomic(self._root / INFO_PATH, self._info)
+        _write_atomically(self._root / INFO_PATH, lambda tmp: _dump_json(tmp, self._info))
 
     # ---- closing -----------------------------------------------------------------------------------------
 
@@ -923,6 +1002,11 @@ class DatasetWriter:
         """
         if self._finalized:
             return
+        if self._failure is not None:
+            self.discard_episode()
+            self._cleanup_staging()
+            self._finalized = True
+            raise DatasetError(self._failure)
         if self._frame_tasks:
             raise DatasetError(
                 f"{len(self._frame_tasks)} frames were added after the last save_episode(); call save_episode() "

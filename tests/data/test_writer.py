@@ -316,3 +316,59 @@ def test_a_writer_abandoned_mid_episode_leaves_a_readable_dataset(tmp_path):
     writer.finalize()
     assert not (root / writer_module.STAGING_DIR).exists()
     assert open_dataset(root).num_frames == 5
+
+
+def _snapshot(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*")
+            if p.is_file() and writer_module.STAGING_DIR not in p.parts}
+
+
+@pytest.mark.parametrize("broken", ["encode_video", "_tasks_table"])
+def test_a_failing_save_changes_nothing_and_keeps_the_episode_for_a_retry(tmp_path, monkeypatch, broken):
+    root = tmp_path / "retry"
+    writer = DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264")
+    record(writer, [4])
+    for t in range(3):
+        writer.add_frame(tiny_frame(t), task="a new task")
+    before = _snapshot(root)
+    original = getattr(writer_module, broken)
+
+    def fail(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(writer_module, broken, fail)
+    with pytest.raises(DatasetError, match="episode 1.*disk full.*still buffered"):
+        writer.save_episode()
+    assert _snapshot(root) == before
+    assert writer.episode_num_frames == 3 and writer.num_episodes == 1
+    monkeypatch.setattr(writer_module, broken, original)
+    assert writer.save_episode() == 1
+    writer.finalize()
+    ds = open_dataset(root)
+    assert ds.episode_lengths.tolist() == [4, 3] and ds.episode_task(1) == "a new task"
+    assert not [p for p in root.rglob("*.tmp")]
+
+
+def test_a_failure_while_renaming_stops_the_writer_and_keeps_saved_episodes(tmp_path, monkeypatch):
+    root = tmp_path / "rename"
+    writer = DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264")
+    record(writer, [4, 2])
+    writer.add_frame(tiny_frame(1), task="reach")
+    real_replace = writer_module.os.replace
+    calls = []
+
+    def replace_once_then_fail(src, dst):
+        calls.append(dst)
+        if len(calls) > 1:  # the video file is in place, the data file is not
+            raise OSError("device vanished")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(writer_module.os, "replace", replace_once_then_fail)
+    with pytest.raises(DatasetError, match="renaming.*device vanished.*accepts nothing more"):
+        writer.save_episode()
+    monkeypatch.setattr(writer_module.os, "replace", real_replace)
+    with pytest.raises(DatasetError, match="accepts nothing more"):
+        writer.add_frame(tiny_frame(), task="reach")
+    ds = open_dataset(root)
+    assert ds.episode_lengths.tolist() == [4, 2]
+    assert ds.get(5)["observation.images.cam"].mean() == pytest.approx(10, abs=3)
