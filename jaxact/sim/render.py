@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -436,20 +437,31 @@ def _drawn_poses(scene: RenderScene, geom_xpos, geom_xmat):
     return geom_xpos[ids], geom_xmat[ids]
 
 
-def cast_rays(scene: RenderScene, geom_xpos, geom_xmat, origins, directions, *, tmin: float = 0.0):
-    """Nearest hit of rays against the drawn geoms.
+class RayHits(NamedTuple):
+    """Nearest hits of R rays: distance (R,) float32 along the unit direction (inf where missed), geom_id (R,)
+    int32 model geom id (-1 where missed), normal (R, 3) outward unit surface normal (zeros where missed)."""
+
+    distance: jax.Array
+    geom_id: jax.Array
+    normal: jax.Array
+
+
+def cast_rays(scene: RenderScene, geom_xpos, geom_xmat, origins, directions, *, tmin: float = 0.0) -> RayHits:
+    """Nearest hit of rays against the drawn geoms (the renderer's own intersection code; cf. ``mujoco.mj_ray``).
 
     origins (R, 3) or (3,), directions (R, 3) (any non-zero length); geom_xpos (ngeom, 3), geom_xmat
-    (ngeom, 3, 3) or (ngeom, 9). Returns (distance (R,) float32 along the *unit* direction, inf where missed;
-    model geom id (R,) int32, -1 where missed).
+    (ngeom, 3, 3) or (ngeom, 9). Only front-facing entries count: a ray starting inside a geom misses it.
     """
     pos, mat = _drawn_poses(scene, geom_xpos, geom_xmat)
     directions = jnp.asarray(directions, jnp.float32).reshape(-1, 3)
     directions = directions / jnp.sqrt(jnp.sum(directions * directions, axis=1, keepdims=True))
-    origins = jnp.asarray(origins, jnp.float32).reshape(-1, 3)
+    origins = jnp.broadcast_to(jnp.asarray(origins, jnp.float32).reshape(-1, 3), directions.shape)
     t, idx = _nearest(scene, pos, mat, origins, directions, tmin)
-    geom_id = jnp.where(jnp.isfinite(t), jnp.asarray(scene.geom_ids, jnp.int32)[idx], -1)
-    return t, geom_id
+    hit = jnp.isfinite(t)
+    idx = jnp.where(hit, idx, 0)
+    normal, _, _ = _surface(scene, pos, mat, idx, origins + jnp.where(hit, t, 0.0)[:, None] * directions)
+    geom_id = jnp.where(hit, jnp.asarray(scene.geom_ids, jnp.int32)[idx], -1)
+    return RayHits(distance=t, geom_id=geom_id, normal=jnp.where(hit[:, None], normal, 0.0))
 
 
 def camera_rays(cam_xmat, fovy_deg, height: int, width: int):
