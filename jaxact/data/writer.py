@@ -514,6 +514,9 @@ class DatasetWriter:
         ):
             if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not value > 0:
                 raise DatasetError(f"{name} must be a positive number of MiB, got {value!r}")
+        for name, value, lowest in (("video_crf", video_crf, 0), ("video_gop", video_gop, 1)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lowest):
+                raise DatasetError(f"{name} must be None or an int >= {lowest}, got {value!r}")
         if robot_type is not None and not isinstance(robot_type, str):
             raise DatasetError(f"robot_type must be a string or None, got {robot_type!r}")
         all_features = _normalize_features(features)
@@ -579,7 +582,7 @@ class DatasetWriter:
         self._stats: dict[str, dict[str, np.ndarray]] | None = None
         self._total_frames = 0
         self._num_episodes = 0
-        # Current data parquet: its (chunk, file), the episode tables it holds and its first global index.
+        # Current data parquet: its (chunk, file), the episode tables it holds and their number of frames.
         self._data_file: tuple[int, int] | None = None
         self._data_tables: list[pa.Table] = []
         self._data_file_frames = 0
@@ -587,7 +590,7 @@ class DatasetWriter:
         self._meta_file: tuple[int, int] | None = None
         self._meta_rows: list[dict] = []
         self._meta_schema: pa.Schema | None = None
-        # Per camera: current mp4 (chunk, file) and where it ends (seconds, exact).
+        # Per camera: the (chunk, file) of its current mp4.
         self._video_file: dict[str, tuple[int, int]] = {}
         self._finalized = False
         self._failure: str | None = None  # why a save_episode failed half-way, if one did
@@ -703,15 +706,29 @@ class DatasetWriter:
         numeric = {k: self._validate_numeric(k, frame[k]) for k in self._numeric_user_keys}
         images = {k: self._validate_camera(k, frame[k]) for k in self._video_keys}
 
+        written: list[tuple[_CameraBuffer, int]] = []
+        try:
+            for key, image in images.items():
+                camera = self._cameras.get(key)
+                if camera is None:
+                    staging = self._root / STAGING_DIR
+                    staging.mkdir(parents=True, exist_ok=True)
+                    path = staging / f"episode-{self._num_episodes:06d}.{key}.rgb"
+                    camera = _CameraBuffer(staging_path=path, handle=open(path, "wb"), stats_frames=[])
+                    self._cameras[key] = camera
+                written.append((camera, image.nbytes))
+                camera.handle.write(np.ascontiguousarray(image).tobytes())
+        except OSError as error:
+            # Undo this frame's bytes in every camera touched so that each camera keeps exactly its T frames.
+            for camera, frame_bytes in written:
+                camera.handle.seek(camera.num_frames * frame_bytes)
+                camera.handle.truncate()
+            raise DatasetError(
+                f"add_frame: staging camera frames under {self._root / STAGING_DIR} failed ({error}); the frame "
+                "was not added"
+            ) from error
         for key, image in images.items():
-            camera = self._cameras.get(key)
-            if camera is None:
-                staging = self._root / STAGING_DIR
-                staging.mkdir(parents=True, exist_ok=True)
-                path = staging / f"episode-{self._num_episodes:06d}.{key}.rgb"
-                camera = _CameraBuffer(staging_path=path, handle=open(path, "wb"), stats_frames=[])
-                self._cameras[key] = camera
-            camera.handle.write(np.ascontiguousarray(image).tobytes())
+            camera = self._cameras[key]
             camera.stats_frames.append(np.array(stats_lib.downsample_for_stats(image), copy=True))
             camera.num_frames += 1
         for key, value in numeric.items():

@@ -372,3 +372,35 @@ def test_a_failure_while_renaming_stops_the_writer_and_keeps_saved_episodes(tmp_
     ds = open_dataset(root)
     assert ds.episode_lengths.tolist() == [4, 2]
     assert ds.get(5)["observation.images.cam"].mean() == pytest.approx(10, abs=3)
+
+
+def test_a_failing_camera_write_leaves_every_camera_with_the_same_frames(tmp_path):
+    features = {**tiny_features(), "observation.images.other": {
+        "dtype": "video", "shape": [8, 8, 3], "names": ["height", "width", "channels"]}}
+    writer = DatasetWriter.create(tmp_path / "io", fps=5, features=features, video_codec="h264")
+    frame = {**tiny_frame(1), "observation.images.other": np.full((8, 8, 3), 200, np.uint8)}
+    writer.add_frame(frame, task="reach")
+
+    class FullDisk:
+        def __init__(self, handle):
+            self.handle = handle
+
+        def write(self, data):
+            raise OSError("No space left on device")
+
+        def __getattr__(self, name):
+            return getattr(self.handle, name)
+
+    other = writer._cameras["observation.images.other"]
+    other.handle = FullDisk(other.handle)
+    with pytest.raises(DatasetError, match="staging camera frames.*No space left.*not added"):
+        writer.add_frame(frame, task="reach")
+    other.handle = other.handle.handle
+    assert writer.episode_num_frames == 1
+    writer.add_frame(frame, task="reach")
+    writer.save_episode()
+    writer.finalize()
+    ds = open_dataset(tmp_path / "io")
+    assert ds.num_frames == 2
+    assert ds.get(1)["observation.images.other"].mean() == pytest.approx(200, abs=3)
+    assert ds.get(1)["observation.images.cam"].mean() == pytest.approx(10, abs=3)
