@@ -251,12 +251,7 @@ class VideoEncoding:
 
 
 def encode_video(frames: np.ndarray, path: Path, fps: int, encoding: VideoEncoding) -> None:
-    """Encode (T, H, W, 3) uint8 RGB frames to an mp4 at ``path`` (PyAV numbers the frames; rate = fps).
-
-    SVT-AV1 prints a banner and routine warnings on every encoder it opens; unless ``SVT_LOG`` is set, only its
-    errors are shown.
-    """
-    os.environ.setdefault("SVT_LOG", "1")
+    """Encode (T, H, W, 3) uint8 RGB frames to an mp4 at ``path`` (PyAV numbers the frames; rate = fps)."""
     with av.open(str(path), mode="w", format="mp4", options={"movflags": "faststart"}) as container:
         stream = container.add_stream(encoding.encoder_name, rate=fps, options=encoding.codec_options())
         stream.pix_fmt = encoding.pix_fmt
