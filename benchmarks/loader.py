@@ -36,7 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxact.data import open_dataset  # noqa: E402
-from jaxact.data.loader import Loader, LoaderConfig  # noqa: E402
+from jaxact.data.loader import Loader, LoaderConfig, available_cpus  # noqa: E402
 from jaxact.features import ACTION, CAMERA_TOP, CAMERA_WRIST, OBS_STATE  # noqa: E402
 
 STUDY_EPISODES = 50
@@ -128,28 +128,30 @@ def raw_decode(paths: list[Path], num_threads: int) -> dict:
                 return
 
     threads = [threading.Thread(target=worker) for _ in range(min(num_threads, len(paths)))]
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
-    wall_s = time.perf_counter() - start
+    wall_s, cpu_s = time.perf_counter() - start, time.process_time() - cpu_start
     if errors:
         raise errors[0]
     frames = sum(counts)
-    return {"frames": frames, "wall_s": wall_s, "fps": frames / wall_s, "threads": len(threads)}
+    return {"frames": frames, "wall_s": wall_s, "fps": frames / wall_s, "cpu_s": cpu_s,
+            "frames_per_cpu_s": frames / cpu_s, "threads": len(threads)}
 
 
 # ------------------------------------------------------------------------------------------ loader
 
 
 def first_pass(ds, config: LoaderConfig) -> tuple[Loader, dict]:
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     loader = Loader(ds, config)
     loader.wait_until_cached()
-    wall_s = time.perf_counter() - start
+    wall_s, cpu_s = time.perf_counter() - start, time.process_time() - cpu_start
     frames = loader.num_cached_frames
-    return loader, {"frames": frames, "wall_s": wall_s, "fps": frames / wall_s, "cache_mb": loader.cache_mb}
+    return loader, {"frames": frames, "wall_s": wall_s, "fps": frames / wall_s, "cpu_s": cpu_s,
+                    "frames_per_cpu_s": frames / cpu_s, "cache_mb": loader.cache_mb}
 
 
 def cached_batches(loader: Loader, num_batches: int) -> dict:
@@ -160,8 +162,8 @@ def cached_batches(loader: Loader, num_batches: int) -> dict:
         batch = next(iterator)
     wall_s = time.perf_counter() - start
     iterator.close()
-    shapes = {key: list(value.shape) for key, value in batch.items()}
-    return {"batches": num_batches, "wall_s": wall_s, "batches_per_s": num_batches / wall_s, "shapes": shapes}
+    images = {key: list(value.shape) for key, value in batch.items() if value.ndim == 4}
+    return {"batches": num_batches, "wall_s": wall_s, "batches_per_s": num_batches / wall_s, "image_shapes": images}
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -175,17 +177,18 @@ def parse_size(text: str) -> tuple[int, int]:
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--root", type=Path, help="an existing LeRobot dataset (default: generate one)")
-    parser.add_argument("--episodes", type=int, default=4)
-    parser.add_argument("--frames-per-episode", type=int, default=60)
+    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--frames-per-episode", type=int, default=100)
     parser.add_argument("--study", action="store_true", help="50 episodes x 337 frames, as in the study")
     parser.add_argument("--image-size", type=parse_size, default=(224, 224))
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--action-horizon", type=int, default=100)
     parser.add_argument("--batches", type=int, default=300, help="cached batches timed per image size")
-    parser.add_argument("--decode-workers", type=int, default=os.cpu_count())
+    parser.add_argument("--decode-workers", type=int, default=available_cpus())
     parser.add_argument("--batch-workers", type=int, default=2)
     parser.add_argument("--prefetch", type=int, default=4)
     parser.add_argument("--cache-dir", help="memory-mapped cache files here instead of RAM")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the decode passes (best)")
     parser.add_argument("--skip-native", action="store_true", help="skip the native-size loader passes")
     parser.add_argument("--keep", type=Path, help="keep the generated dataset in this folder")
     args = parser.parse_args(argv)
@@ -207,8 +210,10 @@ def main(argv=None) -> dict:
         videos = sorted((Path(root) / "videos").rglob("*.mp4"))
         if not videos:
             raise SystemExit(f"{root}: no mp4 files under videos/ (the benchmark measures video decoding)")
-        raw = raw_decode(videos, args.decode_workers)
-        raw_1 = raw_decode(videos, 1)
+        def best(runs: list[dict]) -> dict:
+            top = max(runs, key=lambda run: run["fps"])
+            return {**top, **{f"all_{key}": [round(run[key], 2) for run in runs]
+                              for key in ("fps", "frames_per_cpu_s")}}
 
         def config(image_size):
             return LoaderConfig(
@@ -217,13 +222,31 @@ def main(argv=None) -> dict:
                 num_decode_workers=args.decode_workers, cache_budget_mb=1e9, cache_dir=args.cache_dir,
             )
 
-        results = {}
         sizes = [("resized", args.image_size)] + ([] if args.skip_native else [("native", None)])
-        for name, size in sizes:
-            loader, first = first_pass(ds, config(size))
-            with loader:
-                cached = cached_batches(loader, args.batches)
-            results[name] = {"image_size": list(size) if size else None, "first_pass": first, "cached": cached}
+        raw_runs, raw_1_runs = [], []
+        first_runs = {name: [] for name, _ in sizes}
+        cached, stats_s = {}, {}
+        # Interleaved repeats (best of each): on a shared machine the load changes between measurements.
+        for repeat in range(args.repeats):
+            raw_runs.append(raw_decode(videos, args.decode_workers))
+            if repeat == 0 or args.decode_workers == 1:
+                raw_1_runs.append(raw_decode(videos, 1))
+            for name, size in sizes:
+                loader, first = first_pass(ds, config(size))
+                with loader:
+                    first_runs[name].append(first)
+                    if repeat == args.repeats - 1:
+                        cached[name] = cached_batches(loader, args.batches)
+                        if name == "resized":
+                            start = time.perf_counter()
+                            loader.norm_stats
+                            stats_s[name] = time.perf_counter() - start
+        raw, raw_1 = best(raw_runs), best(raw_1_runs)
+        results = {
+            name: {"image_size": list(size) if size else None, "first_pass": best(first_runs[name]),
+                   "cached": cached[name], **({"norm_stats_s": stats_s[name]} if name in stats_s else {})}
+            for name, size in sizes
+        }
 
         report = {
             "benchmark": "loader",
@@ -233,17 +256,36 @@ def main(argv=None) -> dict:
                 "fps": ds.fps, "video_files": len(videos),
                 "video_mb": round(sum(p.stat().st_size for p in videos) / 2**20, 2),
             },
-            "host": {"cpu_count": os.cpu_count(), "python": platform.python_version(), "pyav": av.__version__,
+            "host": {"cpu_count": os.cpu_count(), "cpus_available": available_cpus(), "python": platform.python_version(), "pyav": av.__version__,
                      "numpy": np.__version__},
             "threads": {"decode_workers": args.decode_workers, "batch_workers": args.batch_workers,
                         "prefetch": args.prefetch, "raw_decode_threads": raw["threads"]},
             "batch_size": args.batch_size, "action_horizon": args.action_horizon,
             "raw_decode": raw, "raw_decode_1_thread": raw_1,
             **results,
+            # Wall-clock ratios (best run of each) swing with the machine's load; per-CPU-second ratios (medians
+            # over the interleaved repeats) compare the work per frame and hold under load.
             "ratios": {
-                f"{name}_first_pass_over_raw": results[name]["first_pass"]["fps"] / raw["fps"] for name in results
+                **{f"{name}_first_pass_over_raw_wall": results[name]["first_pass"]["fps"] / raw["fps"]
+                   for name in results},
+                **{f"{name}_first_pass_over_raw_per_cpu_s": float(np.median(
+                    [f["frames_per_cpu_s"] / r["frames_per_cpu_s"] for f, r in zip(first_runs[name], raw_runs)]))
+                   for name in results},
+            },
+            "goals": {
+                "first_pass_over_raw_min": 0.8,
+                "cached_batches_per_s_min": {"224x224_on_2_cores": 200, "480x640_on_16_cores": 150},
             },
         }
+        for name in results:
+            first, cached_run = results[name]["first_pass"], results[name]["cached"]
+            print(
+                f"{name:8s} raw {raw['fps']:7.1f} fps ({raw['frames_per_cpu_s']:6.1f}/cpu-s) | first pass "
+                f"{first['fps']:7.1f} fps ({first['frames_per_cpu_s']:6.1f}/cpu-s) | cached "
+                f"{cached_run['batches_per_s']:7.1f} batches/s of {args.batch_size} at "
+                f"{cached_run['image_shapes'][ds.camera_keys[0]][1:3]}",
+                file=sys.stderr,
+            )
         print(json.dumps(report))
         return report
     finally:

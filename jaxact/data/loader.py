@@ -73,7 +73,7 @@ class LoaderConfig:
     drop_last: drop the last, smaller batch of each epoch (keeps one batch shape for a jitted step).
     repeat: True makes iteration endless, crossing epoch boundaries (step-based training).
     prefetch: batches assembled ahead of the consumer. num_batch_workers: threads assembling them.
-    num_decode_workers: threads decoding episodes into the cache (None: os.cpu_count()).
+    num_decode_workers: threads decoding (episode, camera) pairs into the cache (None: the CPUs available).
     cache_budget_mb: the most RAM the frame cache may take (ignored when cache_dir is set).
     cache_dir: None keeps the cache in RAM; a folder holds one memory-mapped uint8 file per camera instead
         (removed at ``close``).
@@ -215,6 +215,13 @@ def _camera_hw(features: Mapping[str, Any], camera_key: str) -> tuple[int, int]:
 
 # ---------------------------------------------------------------------------------------------------------------
 # Threads.
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one, else os.cpu_count())."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
 
 
 class _WorkerPool:
@@ -407,13 +414,12 @@ class Loader:
     def _start_decoding(self):
         num_episodes = self.episodes.size
         self._cameras_done = np.zeros(num_episodes, dtype=np.int64)
-        self._episode_image_stats: list[dict] = [{} for _ in range(num_episodes)]
         self._decode_error: BaseException | None = None
         self._decode_cond = threading.Condition()
         self._decode_futures: list[Future] = []
         if not self.camera_keys:
             return
-        num_workers = self.config.num_decode_workers or os.cpu_count() or 1
+        num_workers = self.config.num_decode_workers or available_cpus()
         self._decode_pool = _WorkerPool(min(num_workers, num_episodes * len(self.camera_keys)), "jaxact-decode")
         for position in range(num_episodes):
             for key in self.camera_keys:
@@ -456,7 +462,6 @@ class Loader:
                     f"{self._ds.root}: episode {episode_index} camera {camera_key!r} decoded {count} frames, "
                     f"expected its {length}"
                 )
-            stats = _image_stats(rows, camera_key, self._ds.features)
         except _Stopped:
             return
         except BaseException as error:
@@ -466,7 +471,6 @@ class Loader:
                 self._decode_cond.notify_all()
             raise
         with self._decode_cond:
-            self._episode_image_stats[position][camera_key] = stats
             self._cameras_done[position] += 1
             self._num_cached_frames += length
             self._decode_cond.notify_all()
@@ -498,9 +502,11 @@ class Loader:
 
     @property
     def norm_stats(self) -> dict[str, dict[str, np.ndarray]]:
-        """Stats of this loader's episodes only (give it the training split): for ``observation.state``,
-        ``action`` (from the parquet columns) and each camera (per channel, (3, 1, 1), in [0, 1], from the cache
-        at training resolution); each {"mean", "std", "min", "max", "count"}. Blocks until the cache is full."""
+        """Stats of this loader's episodes only (give it the training split), by ``jaxact.data.stats`` (LeRobot's
+        per-episode stats, then aggregated): ``observation.state`` and ``action`` from the parquet columns, each
+        camera per channel ((3, 1, 1), in [0, 1]) from the cache at training resolution; each {"mean", "std",
+        "min", "max", "count", "q01" ... "q99"}. Computed on first access (waits for the cache to be full; the
+        image stats run on the decode threads), then kept."""
         if self._norm_stats is None:
             features = {key: self._ds.features[key] for key in (OBS_STATE, ACTION)}
             per_episode = []
@@ -511,10 +517,20 @@ class Loader:
                     compute_episode_stats({OBS_STATE: self._state[rows], ACTION: self._action[rows]}, features)
                 )
             self.wait_until_cached()
-            for position, stats in enumerate(per_episode):
-                stats.update(self._episode_image_stats[position])
+            # Image stats per (episode, camera) from the cache, on the (now idle) decode threads.
+            jobs = [(position, key) for position in range(self.episodes.size) for key in self.camera_keys]
+            futures = [self._decode_pool.submit(self._episode_image_stats, *job) for job in jobs]
+            for (position, key), future in zip(jobs, futures):
+                per_episode[position][key] = future.result()
             self._norm_stats = aggregate_stats(per_episode)
         return self._norm_stats
+
+    def _episode_image_stats(self, position: int, camera_key: str) -> dict[str, np.ndarray]:
+        """LeRobot's per-episode stats of one camera's cached (T, H, W, 3) uint8 frames (per channel, in [0, 1])."""
+        self._check_open()
+        start = int(self.episode_starts[position])
+        rows = self._cache[camera_key][start:start + int(self.episode_lengths[position])]
+        return compute_episode_stats({camera_key: rows}, {camera_key: self._ds.features[camera_key]})[camera_key]
 
     # -- order and position -------------------------------------------------------------------------------------
 
@@ -709,6 +725,3 @@ class Loader:
         )
 
 
-def _image_stats(rows: np.ndarray, camera_key: str, features: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """LeRobot's per-episode stats of one camera's (T, H, W, 3) uint8 frames (per channel, in [0, 1])."""
-    return compute_episode_stats({camera_key: rows}, {camera_key: features[camera_key]})[camera_key]
