@@ -7,6 +7,8 @@ import av
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from jaxact.data import DatasetError, DatasetWriter, open_dataset, so101_features
 from jaxact.data import writer as writer_module
@@ -404,3 +406,27 @@ def test_a_failing_camera_write_leaves_every_camera_with_the_same_frames(tmp_pat
     assert ds.num_frames == 2
     assert ds.get(1)["observation.images.other"].mean() == pytest.approx(200, abs=3)
     assert ds.get(1)["observation.images.cam"].mean() == pytest.approx(10, abs=3)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(episodes=st.lists(st.lists(st.sampled_from(["reach", "grasp", "lift"]), min_size=1, max_size=6),
+                         min_size=1, max_size=4))
+def test_any_sequence_of_episodes_reads_back_in_order(tmp_path_factory, episodes):
+    """Random episode lengths (1 frame included) and per-frame tasks: every frame comes back where it was put."""
+    root = tmp_path_factory.mktemp("property") / "ds"
+    with DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264") as writer:
+        for episode, tasks in enumerate(episodes):
+            for t, task in enumerate(tasks):
+                writer.add_frame(tiny_frame(10 * episode + t), task=task)
+            writer.save_episode()
+    ds = open_dataset(root)
+    assert ds.episode_lengths.tolist() == [len(tasks) for tasks in episodes]
+    flat = [(e, t, task) for e, tasks in enumerate(episodes) for t, task in enumerate(tasks)]
+    for index, (episode, t, task) in enumerate(flat):
+        item = ds.get(index)
+        assert (item["episode_index"], item["frame_index"], item["index"], item["task"]) == (episode, t, index, task)
+        assert item["timestamp"] == np.float32(t / 5)
+        np.testing.assert_array_equal(item["observation.state"], [10 * episode + t, -(10 * episode + t)])
+        assert abs(float(item["observation.images.cam"].mean()) - (10 * (10 * episode + t)) % 256) < 4
+    assert ds.stats["index"]["count"].tolist() == [len(flat)]
+    assert ds.stats["observation.state"]["max"][0] == max(10 * e + t for e, t, _ in flat)
