@@ -453,6 +453,19 @@ def test_batches_equal_lerobot_items_and_ds_get(name):
     assert golden[ACTION_IS_PAD].any()  # the fixture does reach past episode ends
 
 
+def test_chunks_longer_than_an_episode_equal_ds_get():
+    ds = open_dataset(FIXTURES / "lerobot06_v30_av1")
+    horizon = 25  # longer than every episode (12, 17, 9 frames)
+    with Loader(ds, LoaderConfig(batch_size=38, action_horizon=horizon, shuffle=False)) as loader:
+        batch = loader.get_batch(np.arange(ds.num_frames))
+        assert len(loader) == loader.steps_per_epoch == 1
+    for index in range(ds.num_frames):
+        item = ds.get(index, action_horizon=horizon)
+        np.testing.assert_array_equal(batch[ACTION][index], item[ACTION])
+        np.testing.assert_array_equal(batch[ACTION_IS_PAD][index], item[ACTION_IS_PAD])
+    assert batch[ACTION_IS_PAD][:, -1].all() and not batch[ACTION_IS_PAD][:, 0].any()
+
+
 def test_resized_images_equal_pyav_resize_of_the_same_frames():
     root = FIXTURES / "lerobot06_v30_av1"  # one mp4 per camera holding the episodes in order
     ds = open_dataset(root)
