@@ -142,6 +142,8 @@ def numeric_stats(values: np.ndarray) -> dict[str, np.ndarray]:
     values = np.asarray(values)
     if values.ndim == 0 or values.shape[0] == 0:
         raise StatsError(f"numeric feature values must have a non-empty frame axis, got shape {values.shape}")
+    if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
+        raise StatsError(f"numeric feature values hold non-finite entries (NaN or inf), shape {values.shape}")
     if values.ndim == 1:
         out = _column_stats(values.reshape(-1, 1))
         return {key: value if key == "count" else value.reshape(1) for key, value in out.items()}
@@ -185,7 +187,12 @@ def image_stats(frames_hwc: np.ndarray | Sequence[np.ndarray], is_depth_map: boo
     num_frames = len(frames_hwc)
     if num_frames == 0:
         raise StatsError("camera feature has no frames")
-    picked = [downsample_for_stats(frames_hwc[int(i)]) for i in image_sample_indices(num_frames)]
+    picked = []
+    for i in image_sample_indices(num_frames):
+        frame = np.asarray(frames_hwc[int(i)])
+        if frame.ndim != 3 or (frame.dtype != np.uint8 and not is_depth_map):
+            raise StatsError(f"camera frame {int(i)}: expected (H, W, C) uint8, got {frame.dtype} of shape {frame.shape}")
+        picked.append(downsample_for_stats(frame))
     return image_stats_from_samples(np.stack(picked), is_depth_map=is_depth_map)
 
 
@@ -220,12 +227,18 @@ def compute_episode_stats(episode: Mapping[str, np.ndarray], features: Mapping[s
                     f"camera feature {key!r}: expected (T, H, W, C) uint8 frames, got {frames.shape} {frames.dtype}"
                 )
             is_depth = bool((features[key].get("info") or {}).get("is_depth_map", False))
-            out[key] = image_stats(frames, is_depth_map=is_depth)
+            try:
+                out[key] = image_stats(frames, is_depth_map=is_depth)
+            except StatsError as error:
+                raise StatsError(f"camera feature {key!r}: {error}") from error
         else:
             array = np.asarray(values)
             if not (np.issubdtype(array.dtype, np.number) or array.dtype == np.bool_):
                 raise StatsError(f"feature {key!r}: expected numeric values, got dtype {array.dtype}")
-            out[key] = numeric_stats(array)
+            try:
+                out[key] = numeric_stats(array)
+            except StatsError as error:
+                raise StatsError(f"feature {key!r}: {error}") from error
     return out
 
 

@@ -157,6 +157,10 @@ def test_compute_episode_stats_rejects_undeclared_features_and_bad_frames():
         stats.compute_episode_stats({"y": np.zeros((3, 2))}, features)
     with pytest.raises(DatasetError, match=r"'cam'.*\(T, H, W, C\) uint8"):
         stats.compute_episode_stats({"cam": np.zeros((3, 4, 4, 3), np.float32)}, features)
+    with pytest.raises(DatasetError, match=r"'cam'.*frame 1: expected \(H, W, C\) uint8, got int64"):
+        stats.compute_episode_stats({"cam": [np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4, 3), np.int64)]}, features)
+    with pytest.raises(DatasetError, match=r"'x'.*non-finite"):
+        stats.compute_episode_stats({"x": np.array([[0.0, 1.0], [np.inf, 2.0]])}, features)
 
 
 def test_norm_stats_file_round_trips_and_is_plain_json(tmp_path):
