@@ -639,13 +639,15 @@ class Loader:
         return self._assemble(sample_indices)
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+        """Batches from the current position: to the end of the epoch, or forever with ``repeat=True``."""
         self._check_open()
-        if self._iterating:
-            raise RuntimeError("Loader: only one iterator at a time (finish or close the previous one)")
-        self._iterating = True
         return self._iterate()
 
     def _iterate(self) -> Iterator[dict[str, np.ndarray]]:
+        self._check_open()
+        if self._iterating:
+            raise RuntimeError("Loader: only one active iterator at a time (exhaust or close() the previous one)")
+        self._iterating = True
         if self._batch_pool is None:
             self._batch_pool = _WorkerPool(self.config.num_batch_workers, "jaxact-batch")
         schedule = self._schedule()

@@ -299,6 +299,28 @@ def test_breaking_out_of_a_loop_keeps_the_position():
     assert_batches_equal(head + tail, whole_epoch)
 
 
+def test_evaluation_pattern_puts_the_loader_back_where_it_was():
+    ds = ArrayDataset()
+    with Loader(ds, LoaderConfig(batch_size=4, action_horizon=2, seed=3)) as loader:
+        first = []
+        for _ in range(2):  # as jaxact.models.train.evaluate does: remember, read some batches, close, restore
+            position = loader.state_dict()
+            iterator = iter(loader)
+            first.append(next(iterator))
+            iterator.close()
+            loader.load_state_dict(position)
+        assert_batches_equal(first[:1], first[1:])
+        unstarted = iter(loader)
+        unstarted.close()
+        loader.load_state_dict(position)
+        active = iter(loader)
+        next(active)
+        with pytest.raises(RuntimeError, match="only one active iterator"):
+            next(iter(loader))
+        with pytest.raises(RuntimeError, match="while an iterator"):
+            loader.load_state_dict(position)
+
+
 def test_load_state_dict_rejects_a_different_run():
     ds = ArrayDataset()
     with Loader(ds, LoaderConfig(batch_size=4, seed=1)) as loader:
