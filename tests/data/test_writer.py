@@ -430,3 +430,15 @@ def test_any_sequence_of_episodes_reads_back_in_order(tmp_path_factory, episodes
         assert abs(float(item["observation.images.cam"].mean()) - (10 * (10 * episode + t)) % 256) < 4
     assert ds.stats["index"]["count"].tolist() == [len(flat)]
     assert ds.stats["observation.state"]["max"][0] == max(10 * e + t for e, t, _ in flat)
+
+
+@pytest.mark.parametrize("codec, canonical, preset", [("av1", "av1", 12), ("libx264", "h264", None), ("hevc", "hevc", None)])
+def test_codec_names_and_their_info_block(tmp_path, codec, canonical, preset):
+    root = tmp_path / codec
+    with DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec=codec) as writer:
+        record(writer, [3, 2])
+    info = json.loads((root / "meta/info.json").read_text())["features"]["observation.images.cam"]["info"]
+    assert (info["video.codec"], info["video.preset"], info["video.g"], info["video.crf"]) == (canonical, preset, 2, 30)
+    assert (info["video.height"], info["video.width"], info["video.fps"], info["video.pix_fmt"]) == (16, 16, 5, "yuv420p")
+    ds = open_dataset(root)
+    assert [round(float(ds.get(i)["observation.images.cam"].mean()) / 10) for i in range(5)] == [0, 1, 2, 0, 1]
