@@ -363,6 +363,7 @@ def write_json_atomic(path: Path, payload) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as handle:
             json.dump(payload, handle, indent=4, ensure_ascii=False)
+        os.chmod(tmp_name, 0o644)  # mkstemp makes 0600 files
         os.replace(tmp_name, path)
     except BaseException:
         if os.path.exists(tmp_name):
