@@ -313,11 +313,16 @@ class Loader:
         self._position = 0
         self._norm_stats: dict | None = None
 
-        self._load_columns(episodes)
+        self._decode_cond = threading.Condition()
         self._num_cached_frames = 0
-        self._image_hw = {key: self.config.image_size or _camera_hw(ds.features, key) for key in self.camera_keys}
-        self._allocate_cache()
-        self._start_decoding()
+        try:
+            self._load_columns(episodes)
+            self._image_hw = {key: self.config.image_size or _camera_hw(ds.features, key) for key in self.camera_keys}
+            self._allocate_cache()
+            self._start_decoding()
+        except BaseException:
+            self.close()  # threads and cache files made so far
+            raise
         _OPEN_LOADERS.add(self)
 
     # -- construction -------------------------------------------------------------------------------------------
@@ -395,6 +400,8 @@ class Loader:
                 h, w = self._image_hw[key]
                 self._cache[key] = np.empty((self.num_samples, h, w, 3), dtype=np.uint8)
             return
+        if os.path.exists(config.cache_dir) and not os.path.isdir(config.cache_dir):
+            raise ValueError(f"LoaderConfig.cache_dir={config.cache_dir!r} exists and is not a folder")
         os.makedirs(config.cache_dir, exist_ok=True)
         free_mb = shutil.disk_usage(config.cache_dir).free / _MB
         if needed_mb > free_mb:
@@ -415,7 +422,6 @@ class Loader:
         num_episodes = self.episodes.size
         self._cameras_done = np.zeros(num_episodes, dtype=np.int64)
         self._decode_error: BaseException | None = None
-        self._decode_cond = threading.Condition()
         self._decode_futures: list[Future] = []
         if not self.camera_keys:
             return

@@ -9,6 +9,7 @@ The tests at the end run the loader on real LeRobot v3.0 datasets written with `
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -381,6 +382,19 @@ def test_cache_over_budget_is_refused_naming_the_megabytes():
     with Loader(ds, LoaderConfig(batch_size=2, image_size=(24, 32), cache_budget_mb=10)) as loader:
         assert loader.cache_mb == 7 * 24 * 32 * 3 * 2 / 2**20
     assert ds.decode_calls == [] and loader_threads() == []
+
+
+def test_memory_mapped_cache_is_refused_when_the_disk_is_too_small(tmp_path, monkeypatch):
+    ds = ArrayDataset()
+    needed_mb = 42 * 6 * 8 * 3 * 2 / 2**20
+    free = shutil.disk_usage(tmp_path)._replace(free=int(needed_mb * 2**20) - 1)
+    monkeypatch.setattr("jaxact.data.loader.shutil.disk_usage", lambda path: free)
+    with pytest.raises(CacheBudgetError, match=rf"needs {needed_mb:.1f} MB .* but {tmp_path} has"):
+        Loader(ds, LoaderConfig(cache_dir=str(tmp_path)))
+    assert list(tmp_path.iterdir()) == [] and loader_threads() == []
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(ValueError, match="a_file' exists and is not a folder"):
+        Loader(ds, LoaderConfig(cache_dir=str(tmp_path / "a_file")))
 
 
 def test_decode_worker_error_is_reraised_in_the_consumer():
