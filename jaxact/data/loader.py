@@ -317,6 +317,11 @@ class Loader:
         self._num_cached_frames = 0
         try:
             self._load_columns(episodes)
+            if self.steps_per_epoch == 0:
+                raise ValueError(
+                    f"Loader: batch_size={self.config.batch_size} with drop_last=True leaves no batch in an epoch of "
+                    f"{self.num_samples} samples ({len(self.episodes)} episodes); lower batch_size or set drop_last=False"
+                )
             self._image_hw = {key: self.config.image_size or _camera_hw(ds.features, key) for key in self.camera_keys}
             self._allocate_cache()
             self._start_decoding()

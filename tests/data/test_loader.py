@@ -322,6 +322,14 @@ def test_evaluation_pattern_puts_the_loader_back_where_it_was():
             loader.load_state_dict(position)
 
 
+def test_an_epoch_without_a_full_batch_is_refused():
+    ds = ArrayDataset(lengths=(3, 4))
+    with pytest.raises(ValueError, match="batch_size=8 with drop_last=True leaves no batch in an epoch of 7 samples"):
+        Loader(ds, LoaderConfig(batch_size=8, repeat=True))
+    with Loader(ds, LoaderConfig(batch_size=8, drop_last=False, action_horizon=2)) as loader:
+        assert [len(b["frame_index"]) for b in collect(loader)] == [7]
+
+
 def test_load_state_dict_rejects_a_different_run():
     ds = ArrayDataset()
     with Loader(ds, LoaderConfig(batch_size=4, seed=1)) as loader:
