@@ -808,8 +808,8 @@ class DatasetWriter:
                 tmp.unlink(missing_ok=True)
             for path in encoded.values():
                 path.unlink(missing_ok=True)
-            if isinstance(error, DatasetError):
-                raise
+            if isinstance(error, DatasetError) or not isinstance(error, Exception):
+                raise  # DatasetErrors say what happened already; KeyboardInterrupt & co. pass through
             raise DatasetError(
                 f"save_episode of episode {episode_index} failed before anything in {self._root} changed ({error!r});"
                 " the episode is still buffered: call save_episode() again or discard_episode()"
