@@ -315,6 +315,8 @@ class Loader:
 
         self._decode_cond = threading.Condition()
         self._num_cached_frames = 0
+        self.episodes = np.zeros(0, np.int64)
+        self.num_samples, self.camera_keys, self._image_hw, self.cache_mb = 0, (), {}, 0.0
         try:
             self._load_columns(episodes)
             if self.steps_per_epoch == 0:

@@ -386,7 +386,7 @@ def test_cache_over_budget_is_refused_naming_the_megabytes():
     ds = ArrayDataset(lengths=(3, 4), hw=(480, 640))
     needed_mb = 7 * 480 * 640 * 3 * 2 / 2**20
     with pytest.raises(CacheBudgetError, match=rf"needs {needed_mb:.1f} MB .*cache_budget_mb=10"):
-        Loader(ds, LoaderConfig(cache_budget_mb=10))
+        Loader(ds, LoaderConfig(batch_size=2, cache_budget_mb=10))
     with Loader(ds, LoaderConfig(batch_size=2, image_size=(24, 32), cache_budget_mb=10)) as loader:
         assert loader.cache_mb == 7 * 24 * 32 * 3 * 2 / 2**20
     assert ds.decode_calls == [] and loader_threads() == []
