@@ -23,6 +23,7 @@ normalising state and targets is what LeRobot does for every policy and keeps th
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -199,11 +200,17 @@ def _check_norm_stats(config: BCConfig, norm_stats) -> None:
             raise PolicyError(f"norm stats for {key!r} have shape {shape}; BCConfig expects ({width},)")
 
 
+@functools.lru_cache(maxsize=8)
+def _compiled_init(config: BCConfig):
+    """One compiled init per config (eager init would compile every initializer separately)."""
+    images = {key: jnp.zeros((1, *config.image_size, 3), jnp.float32) for key in config.image_keys}
+    state = jnp.zeros((1, config.state_dim), jnp.float32)
+    return jax.jit(lambda key: BC(config).init(key, images, state))
+
+
 def bc_init(rng: jax.Array, config: BCConfig) -> dict:
     """Variables {"params", "constants"?}; both ResNet encoders get ``config.pretrained_backbone`` if set."""
-    images = {key: jnp.zeros((1, *config.image_size, 3), jnp.float32) for key in config.image_keys}
-    variables = BC(config).init(rng, images, jnp.zeros((1, config.state_dim), jnp.float32), train=False)
-    variables = jax.tree_util.tree_map(lambda x: x, dict(variables))  # plain dicts
+    variables = dict(_compiled_init(config)(rng))
     if config.pretrained_backbone is not None:
         if config.backbone != "resnet18":
             raise PolicyError("BCConfig.pretrained_backbone needs backbone='resnet18'")

@@ -54,6 +54,20 @@ def _leaf_shapes(tree) -> dict[str, tuple]:
     return {_path_str(path): tuple(np.shape(leaf)) for path, leaf in leaves}
 
 
+class _KeepLowest:
+    """Preserve the checkpoint with the lowest ``metric`` (earliest on ties, as early stopping counts)."""
+
+    def __init__(self, metric: str):
+        self.metric = metric
+
+    def should_preserve(self, checkpoints, *, context) -> list[bool]:
+        del context
+        scored = [(float(info.metrics[self.metric]), info.step) for info in checkpoints
+                  if info.metrics and self.metric in info.metrics]
+        best = min(scored)[1] if scored else None
+        return [info.step == best for info in checkpoints]
+
+
 class Checkpointer:
     """Save / restore ``TrainState`` + loader position + metadata with orbax (see the module docstring)."""
 
@@ -72,16 +86,12 @@ class Checkpointer:
         self.best_metric = best_metric
         policies = [checkpoint_managers.LatestN(n=keep)]
         if keep_best:
-            policies.append(
-                checkpoint_managers.BestN(
-                    get_metric_fn=lambda metrics: float(metrics.get(best_metric, math.inf)),
-                    reverse=True,  # sorted descending; BestN keeps the tail, i.e. the lowest val_mae
-                    n=1,
-                    keep_checkpoints_without_metrics=False,
-                )
-            )
+            policies.append(_KeepLowest(best_metric))
         options = ocp.CheckpointManagerOptions(
             preservation_policy=checkpoint_managers.AnyPreservationPolicy(policies),
+            # best_fn makes orbax write each step's metrics (BestN and best_step read them).
+            best_fn=lambda metrics: float(metrics.get(best_metric, math.inf)),
+            best_mode="min",
             create=True,
         )
         self._manager = ocp.CheckpointManager(directory, item_names=ITEMS, options=options)
@@ -100,7 +110,7 @@ class Checkpointer:
             metrics = self._manager.metrics(step)
             if metrics and self.best_metric in metrics:
                 scored.append((float(metrics[self.best_metric]), step))
-        return min(scored)[1] if scored else None
+        return min(scored)[1] if scored else None  # earliest on ties, like _KeepLowest
 
     # ---- save / restore ----
     def save(self, step: int, state, *, loader_state: Mapping[str, Any] | None = None,
@@ -111,7 +121,7 @@ class Checkpointer:
             loader=ocp.args.JsonSave(dict(loader_state) if loader_state is not None else {}),
             meta=ocp.args.JsonSave(dict(meta) if meta is not None else {}),
         )
-        return self._manager.save(int(step), args=args, metrics=dict(metrics) if metrics else None)
+        return self._manager.save(int(step), args=args, metrics=dict(metrics) if metrics else {})
 
     def restore(self, template, step: int | None = None, *, run_config: Mapping[str, Any] | None = None):
         """(state, loader_state or None, meta) of ``step`` (default: the latest), shaped like ``template``.

@@ -198,7 +198,7 @@ def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
 
     def update_fn(updates, state, params=None):
         del params
-        norm = optax.global_norm(updates)
+        norm = optax.tree.norm(updates)
         scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
         return jax.tree_util.tree_map(lambda g: (g * scale).astype(g.dtype), updates), state
 
@@ -232,9 +232,14 @@ def create_train_state(variables: Mapping[str, Any], optimizer: optax.GradientTr
     """A fresh TrainState: ``variables["params"]`` are trained (kept float32), other collections are constants."""
     if "params" not in variables:
         raise TrainConfigError(f"variables must hold a 'params' collection; got {sorted(variables)}")
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype,
-                                    jnp.floating) else jnp.asarray(x), variables["params"])
-    constants = {k: jax.tree_util.tree_map(jnp.asarray, v) for k, v in variables.items() if k != "params"}
+    # Copies: the train step donates its state, and the caller's arrays must survive that.
+    def master_copy(x):
+        x = jnp.asarray(x)
+        return jnp.array(x, jnp.float32 if jnp.issubdtype(x.dtype, jnp.floating) else x.dtype, copy=True)
+
+    params = jax.tree_util.tree_map(master_copy, variables["params"])
+    constants = {k: jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), v)
+                 for k, v in variables.items() if k != "params"}
     return TrainState(
         params=params,
         constants=constants,
@@ -294,7 +299,7 @@ def make_train_step(
     mesh: Mesh | None = None,
     compute_dtype: str = "float32",
     donate: bool = True,
-) -> Callable[[TrainState, Mapping[str, jax.Array]], tuple[TrainState, dict[str, jax.Array]]]:
+) -> "TrainStep":
     """``train_step(state, batch) -> (state, metrics)``, jitted once (state replicated, batch on the data axis).
 
     metrics: the loss function's, plus ``grad_norm`` (before clipping) and ``param_norm``.
@@ -317,17 +322,40 @@ def make_train_step(
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
-        metrics.update(loss=loss, grad_norm=optax.global_norm(grads), param_norm=optax.global_norm(params))
+        metrics.update(loss=loss, grad_norm=optax.tree.norm(grads), param_norm=optax.tree.norm(params))
         new_state = state.replace(params=params, opt_state=opt_state, step=state.step + 1,
                                   rng=jax.random.key_data(rng))
         return new_state, metrics
 
-    return jax.jit(
+    jitted = jax.jit(
         train_step,
         in_shardings=(sharded.replicated, sharded.data),
         out_shardings=(sharded.replicated, sharded.replicated),
         donate_argnums=(0,) if donate else (),
     )
+    return TrainStep(jitted, sharded)
+
+
+class TrainStep:
+    """The jitted ``train_step(state, batch) -> (state, metrics)`` and its placement helpers.
+
+    Call ``place_state`` once on a fresh (or restored) state: the step's outputs are then already where its
+    inputs must be, so it compiles once and never re-traces. ``place_batch`` shards a host batch on the data axis.
+    """
+
+    def __init__(self, jitted, sharded: "_Sharded"):
+        self.jitted = jitted
+        self.mesh = sharded.mesh
+        self._sharded = sharded
+
+    def __call__(self, state: TrainState, batch):
+        return self.jitted(state, batch)
+
+    def place_state(self, state: TrainState) -> TrainState:
+        return self._sharded.put_state(state)
+
+    def place_batch(self, batch: Mapping[str, Any]):
+        return self._sharded.put_batch(batch)[0]
 
 
 def make_eval_step(loss_fn: Callable) -> Callable[[TrainState, Mapping[str, jax.Array]], dict[str, jax.Array]]:

@@ -1,0 +1,232 @@
+"""The training step and loop: one compile, learning, bf16, data parallel, optimizer numerics, early stopping, logs."""
+
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from jaxact.features import CAMERA_TOP, CAMERA_WRIST
+from jaxact.models.bc import BCConfig, bc_init, bc_loss_fn
+from jaxact.models.train import (
+    BatchSpec,
+    FakeLoader,
+    TrainConfig,
+    TrainConfigError,
+    backbone_labels,
+    create_train_state,
+    fit,
+    make_mesh,
+    make_optimizer,
+    make_train_step,
+    read_metrics,
+)
+
+BC_TINY = BCConfig.tiny()
+SPEC = BatchSpec((CAMERA_TOP, CAMERA_WRIST), image_size=(32, 32), action_horizon=1)
+
+
+def counting_loss_fn(counter):
+    loss_fn = bc_loss_fn(BC_TINY, SPEC.norm_stats())
+
+    def traced(variables, batch, rng, train):
+        counter.append(train)  # runs only while jax traces
+        return loss_fn(variables, batch, rng, train)
+
+    return traced
+
+
+def linear_loss_fn(variables, batch, rng, train):
+    """A cheap stand-in model for loop mechanics: actions ~ state @ w, input dropout from ``rng`` when training."""
+    state = batch["observation.state"] / 50.0
+    if train:
+        state = state * jax.random.bernoulli(rng, 0.9, state.shape) / 0.9
+    predicted = state @ variables["params"]["w"]
+    target = batch["action"][:, 0]
+    mae = jnp.mean(jnp.abs(predicted - target))
+    return jnp.mean((predicted - target) ** 2), {"mae": mae}
+
+
+LINEAR_VARIABLES = {"params": {"w": jnp.zeros((6, 6), jnp.float32)}}
+
+
+def tiny_state(config, seed=0):
+    return create_train_state(bc_init(jax.random.key(seed), BC_TINY), make_optimizer(config), config.seed)
+
+
+def test_fit_compiles_the_train_and_eval_steps_once(tmp_path):
+    traces = []
+    config = TrainConfig.bc_study(batch_size=4, steps=12, eval_every=4, save_every=100, log_every=3)
+    loader = FakeLoader(SPEC, 4, seed=0)
+    result = fit(config, counting_loss_fn(traces), bc_init(jax.random.key(0), BC_TINY), loader,
+                 val_data=FakeLoader(SPEC, 4, seed=1, num_batches=2), run_dir=tmp_path, progress=False)
+    assert result.step == 12
+    assert traces.count(True) == 1 and traces.count(False) == 1
+    records = read_metrics(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in records if r["split"] == "train"] == [3, 6, 9, 12]
+    assert [r["step"] for r in records if r["split"] == "val"] == [4, 8, 12]
+    assert {"loss", "mae", "grad_norm", "param_norm", "steps_per_s"} <= set(records[0])
+    assert (tmp_path / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["train_config"]["optimizer"] == "adam" and saved["train_config"]["batch_size"] == 4
+
+
+def test_loss_decreases_on_a_fixed_batch():
+    config = TrainConfig(lr=3e-3, backbone_lr=3e-3, steps=1)
+    traces = []
+    loss_fn = bc_loss_fn(BCConfig.tiny(dropout=0.0), SPEC.norm_stats())
+    step = make_train_step(lambda *args: traces.append(1) or loss_fn(*args), make_optimizer(config))
+    state = step.place_state(tiny_state(config))
+    batch = SPEC.fake_batch(np.random.default_rng(0), 8)
+    losses = []
+    for _ in range(30):
+        state, metrics = step(state, batch)
+        losses.append(float(metrics["loss"]))
+    assert losses[-1] < 0.5 * losses[0]
+    assert int(state.step) == 30
+    assert len(traces) == 1  # compiled once for all 30 steps
+
+
+def test_bfloat16_compute_keeps_float32_master_params():
+    seen = []
+    loss_fn = bc_loss_fn(BC_TINY, SPEC.norm_stats())
+
+    def spying(variables, batch, rng, train):
+        seen.append(jax.tree_util.tree_leaves(variables["params"])[0].dtype)
+        return loss_fn(variables, batch, rng, train)
+
+    config = TrainConfig(compute_dtype="bfloat16", lr=1e-3, backbone_lr=1e-3)
+    step = make_train_step(spying, make_optimizer(config), compute_dtype=config.compute_dtype)
+    state = step.place_state(tiny_state(config))
+    batch = SPEC.fake_batch(np.random.default_rng(0), 8)
+    for _ in range(3):
+        state, metrics = step(state, batch)
+    assert seen == [jnp.bfloat16]
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(state.params))
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+
+
+def test_data_parallel_step_equals_the_single_device_step():
+    assert jax.local_device_count() >= 2, "tests/conftest.py forces 2 host devices"
+    config = TrainConfig(lr=1e-3, backbone_lr=1e-3)
+    loss_fn = bc_loss_fn(BC_TINY, SPEC.norm_stats())
+    batch = SPEC.fake_batch(np.random.default_rng(0), 8)
+    results = []
+    for data_parallel in (False, True):
+        mesh = make_mesh(data_parallel)
+        step = make_train_step(loss_fn, make_optimizer(config), mesh=mesh)
+        state = step.place_state(tiny_state(config))
+        for _ in range(3):
+            state, metrics = step(state, batch)
+        if data_parallel:
+            assert len(state.params["head_0"]["kernel"].sharding.device_set) == 2
+        results.append((jax.device_get(state.params), float(metrics["loss"])))
+    (single, single_loss), (parallel, parallel_loss) = results
+    np.testing.assert_allclose(single_loss, parallel_loss, rtol=1e-5)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), single, parallel)
+
+
+def test_adamw_matches_torch_formula_with_clipping_and_backbone_lr():
+    # One AdamW step from zero moments: p1 = p0 - lr * (wd * p0 + g_hat / (|g_hat| + eps)), with torch's clip
+    # g_hat = g * min(1, 10 / (||g|| + 1e-6)).
+    config = TrainConfig(lr=0.1, backbone_lr=0.01, weight_decay=0.5, grad_clip_norm=10.0)
+    params = {"backbone_top": {"w": jnp.array([1.0, -2.0])}, "head": {"w": jnp.array([3.0])}}
+    grads = {"backbone_top": {"w": jnp.array([12.0, 0.0])}, "head": {"w": jnp.array([-16.0])}}  # norm 20
+    optimizer = make_optimizer(config)
+
+    @jax.jit
+    def one_update(params, grads):
+        updates, _ = optimizer.update(grads, optimizer.init(params), params)
+        return optax.apply_updates(params, updates)
+
+    new = one_update(params, grads)
+    scale = 10.0 / (20.0 + 1e-6)
+
+    def torch_adamw(p, g, lr):
+        g = g * scale
+        return p - lr * 0.5 * p - lr * g / (np.abs(g) + 1e-8)
+
+    np.testing.assert_allclose(new["backbone_top"]["w"], torch_adamw(np.array([1.0, -2.0]), np.array([12.0, 0.0]), 0.01),
+                               rtol=1e-6)
+    np.testing.assert_allclose(new["head"]["w"], torch_adamw(np.array([3.0]), np.array([-16.0]), 0.1), rtol=1e-6)
+    assert backbone_labels(params) == {"backbone_top": {"w": "backbone"}, "head": {"w": "default"}}
+
+
+def test_adam_preset_adds_l2_decay_to_the_gradient_like_torch_adam():
+    config = TrainConfig.bc_study(weight_decay=0.5, lr=0.1, grad_clip_norm=None)
+    params = {"w": jnp.array([2.0])}
+    optimizer = make_optimizer(config)
+
+    @jax.jit
+    def one_update(params, grads):
+        updates, _ = optimizer.update(grads, optimizer.init(params), params)
+        return optax.apply_updates(params, updates)
+
+    # torch Adam: g' = g + wd * p = 0.5 > 0, first step moves by -lr * sign(g')
+    np.testing.assert_allclose(one_update(params, {"w": jnp.array([-0.5])})["w"], [1.9], rtol=1e-6)
+
+
+def test_frozen_constants_are_never_updated():
+    config = TrainConfig(lr=1e-2, backbone_lr=1e-2, weight_decay=0.1)
+    variables = {"params": {"w": jnp.ones(3)}, "constants": {"running_mean": jnp.full(3, 5.0)}}
+
+    def loss_fn(variables, batch, rng, train):
+        loss = jnp.sum((variables["params"]["w"] * batch["x"] - variables["constants"]["running_mean"]) ** 2)
+        return loss, {"mae": loss}
+
+    step = make_train_step(loss_fn, make_optimizer(config))
+    state = step.place_state(create_train_state(variables, make_optimizer(config), 0))
+    for _ in range(3):
+        state, _ = step(state, {"x": jnp.ones((2, 3))})
+    np.testing.assert_array_equal(state.constants["constants"]["running_mean"], np.full(3, 5.0))
+    assert not np.allclose(state.params["w"], 1.0)
+
+
+def test_early_stopping_triggers_after_patience_evaluations(tmp_path):
+    # lr = 0: the validation MAE never improves after the first evaluation, so patience 2 stops at the 3rd.
+    config = TrainConfig.bc_study(batch_size=4, steps=1000, lr=0.0, backbone_lr=0.0, eval_every=2,
+                                  save_every=1000, early_stopping_patience=2, log_every=2)
+    result = fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4),
+                 val_data=FakeLoader(SPEC, 4, seed=5, num_batches=1), run_dir=tmp_path, progress=False)
+    assert result.stopped_early and result.step == 6
+    assert result.best_step == 2
+    assert result.checkpointer.best_step() == 2  # the best checkpoint is kept beside the latest ones
+    val = [r for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "val"]
+    assert [r["step"] for r in val] == [2, 4, 6]
+
+
+def test_progress_bar_reports_rate_and_eta(tmp_path, capsys):
+    config = TrainConfig.bc_study(batch_size=4, steps=3, log_every=1, save_every=100, eval_every=100)
+    fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4), run_dir=tmp_path, progress=True)
+    err = capsys.readouterr().err
+    assert "3/3" in err and "<" in err  # tqdm's "elapsed<remaining" ETA
+
+
+def test_requested_logger_that_is_not_installed_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb -> ImportError
+    config = TrainConfig.bc_study(batch_size=4, steps=2, report_to=("wandb",))
+    with pytest.raises(TrainConfigError, match="pip install wandb"):
+        fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4), run_dir=tmp_path, progress=False)
+    with pytest.raises(TrainConfigError, match="unknown \\['mlflow'\\]"):
+        TrainConfig(report_to=("mlflow",))
+
+
+def test_bad_settings_name_the_field():
+    with pytest.raises(TrainConfigError, match="TrainConfig.batch_size"):
+        TrainConfig(batch_size=0)
+    with pytest.raises(TrainConfigError, match="compute_dtype"):
+        TrainConfig(compute_dtype="float16")
+    with pytest.raises(TrainConfigError, match="optimizer"):
+        TrainConfig(optimizer="sgd")
+
+
+def test_presets_follow_the_study():
+    act = TrainConfig.act_study()
+    assert (act.optimizer, act.lr, act.backbone_lr, act.weight_decay, act.grad_clip_norm, act.batch_size,
+            act.steps) == ("adamw", 1e-5, 1e-5, 1e-4, 10.0, 8, 100_000)
+    bc = TrainConfig.bc_study()
+    assert (bc.optimizer, bc.lr, bc.batch_size, bc.grad_clip_norm, bc.weight_decay) == ("adam", 1e-5, 32, 10.0, 0.0)
+    assert bc.early_stopping_patience is not None
