@@ -320,6 +320,11 @@ def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+def _rowdot(a, b):
+    """Row-wise dot product of (R, 3) arrays as explicit multiply-adds, (R, 1) (no backend reduction kernels)."""
+    return a[:, 0:1] * b[:, 0:1] + a[:, 1:2] * b[:, 1:2] + a[:, 2:3] * b[:, 2:3]
+
+
 def _safe(x):
     """x with magnitudes below _TINY replaced by +-_TINY (keeps 1/x finite)."""
     return jnp.where(jnp.abs(x) < _TINY, jnp.where(x < 0, -_TINY, _TINY), x)
@@ -454,7 +459,7 @@ def cast_rays(scene: RenderScene, geom_xpos, geom_xmat, origins, directions, *, 
     """
     pos, mat = _drawn_poses(scene, geom_xpos, geom_xmat)
     directions = jnp.asarray(directions, jnp.float32).reshape(-1, 3)
-    directions = directions / jnp.sqrt(jnp.sum(directions * directions, axis=1, keepdims=True))
+    directions = directions / jnp.sqrt(_rowdot(directions, directions))
     origins = jnp.broadcast_to(jnp.asarray(origins, jnp.float32).reshape(-1, 3), directions.shape)
     t, idx = _nearest(scene, pos, mat, origins, directions, tmin)
     hit = jnp.isfinite(t)
@@ -542,27 +547,27 @@ def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direc
     idx = jnp.where(hit, idx, 0)
     points = origin + t_safe[:, None] * direction
     normal, local, gtype = _surface(scene, pos, mat, idx, points)
-    facing = jnp.sum(normal * direction, axis=1, keepdims=True) > 0
+    facing = _rowdot(normal, direction) > 0
     normal = jnp.where(facing, -normal, normal)
     base = rgba_drawn[idx, :3]
     if scene.textured:
         base = base * _texture_rgb(scene, idx, local, gtype)
     spec_strength, exponent = scene.specular[idx][:, None], (scene.shininess[idx] * 128.0)[:, None]
     # the headlight travels along the view ray: Lambert n.(-d), half vector = -d
-    n_dot_view = jnp.maximum(-jnp.sum(normal * direction, axis=1, keepdims=True), 0.0)
+    n_dot_view = jnp.maximum(-_rowdot(normal, direction), 0.0)
     diffuse_sum = light.ambient + light.headlight_diffuse * n_dot_view
     specular_sum = light.headlight_specular * spec_strength * jnp.power(n_dot_view, exponent)
     shadow_origin = points + _SHADOW_BIAS_M * normal
     for i in range(light.num_lights):
         to_light_point = light.position[i] - points
-        dist_point = jnp.sqrt(jnp.sum(to_light_point * to_light_point, axis=1, keepdims=True))
+        dist_point = jnp.sqrt(_rowdot(to_light_point, to_light_point))
         to_light_dir = jnp.broadcast_to(-light.direction[i], points.shape)
         to_light = jnp.where(light.is_point[i], to_light_point / jnp.maximum(dist_point, _TINY),
-                             to_light_dir / jnp.sqrt(jnp.sum(light.direction[i] ** 2)))
-        lambert = jnp.maximum(jnp.sum(normal * to_light, axis=1, keepdims=True), 0.0)
+                             to_light_dir / jnp.sqrt(_dot(light.direction[i], light.direction[i])))
+        lambert = jnp.maximum(_rowdot(normal, to_light), 0.0)
         half = to_light - direction
-        half = half / jnp.maximum(jnp.sqrt(jnp.sum(half * half, axis=1, keepdims=True)), _TINY)
-        n_dot_h = jnp.maximum(jnp.sum(normal * half, axis=1, keepdims=True), 0.0)
+        half = half / jnp.maximum(jnp.sqrt(_rowdot(half, half)), _TINY)
+        n_dot_h = jnp.maximum(_rowdot(normal, half), 0.0)
         spec = jnp.where(lambert > 0, spec_strength * jnp.power(n_dot_h, exponent), 0.0)
         visible = jnp.ones_like(lambert)
         if shadows:
