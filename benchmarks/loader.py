@@ -258,8 +258,11 @@ def main(argv=None) -> dict:
             },
             "host": {"cpu_count": os.cpu_count(), "cpus_available": available_cpus(), "python": platform.python_version(), "pyav": av.__version__,
                      "numpy": np.__version__},
+            # raw_decode_threads: one file per thread, so at most the number of files; every stream (raw and the
+            # reader's) is opened with thread_type="AUTO", so FFmpeg adds its own threads under each.
             "threads": {"decode_workers": args.decode_workers, "batch_workers": args.batch_workers,
-                        "prefetch": args.prefetch, "raw_decode_threads": raw["threads"]},
+                        "prefetch": args.prefetch, "raw_decode_threads": raw["threads"],
+                        "stream_thread_type": "AUTO"},
             "batch_size": args.batch_size, "action_horizon": args.action_horizon,
             "raw_decode": raw, "raw_decode_1_thread": raw_1,
             **results,

@@ -375,7 +375,7 @@ class Loader:
             actions.append(np.asarray(columns[ACTION], dtype=np.float32).reshape(length, -1))
             frame_index = columns.get("frame_index")
             frame_indices.append(
-                np.arange(length, dtype=np.int64) if frame_index is None else np.asarray(frame_index, np.int64)
+                np.arange(length, dtype=np.int64) if frame_index is None else np.asarray(frame_index, np.int64).reshape(length)
             )
         self._state = np.concatenate(states)
         self._action = np.concatenate(actions)
