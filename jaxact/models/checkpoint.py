@@ -94,7 +94,9 @@ class Checkpointer:
             best_mode="min",
             create=True,
         )
-        self._manager = ocp.CheckpointManager(directory, item_names=ITEMS, options=options)
+        handlers = {"state": ocp.StandardCheckpointHandler(), "loader": ocp.JsonCheckpointHandler(),
+                    "meta": ocp.JsonCheckpointHandler()}
+        self._manager = ocp.CheckpointManager(directory, options=options, item_handlers=handlers)
 
     # ---- queries ----
     def all_steps(self) -> list[int]:
@@ -162,9 +164,12 @@ class Checkpointer:
     def _check_structure(step_dir: Path, saved_tree, expected_tree) -> None:
         saved = _leaf_shapes(saved_tree)
         expected = _leaf_shapes(expected_tree)
-        missing = sorted(set(expected) - set(saved))
-        extra = sorted(set(saved) - set(expected))
-        reshaped = sorted(k for k in set(saved) & set(expected) if saved[k] != expected[k])
+        def params_first(key):  # the model's own entries say most; the optimizer's mirror them
+            return (not key.startswith("params"), key)
+
+        missing = sorted(set(expected) - set(saved), key=params_first)
+        extra = sorted(set(saved) - set(expected), key=params_first)
+        reshaped = sorted((k for k in set(saved) & set(expected) if saved[k] != expected[k]), key=params_first)
         if missing or extra or reshaped:
             details = []
             if missing:
