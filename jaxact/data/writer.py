@@ -12,7 +12,7 @@ root/videos/<video_key>/chunk-000/file-000.mp4        episodes concatenated (str
 Frames are buffered per episode: numeric values in memory, camera frames as raw RGB in a staging file under
 ``root/.staging`` (so ``add_frame`` stays cheap), plus each frame strided for the image statistics.
 ``save_episode`` encodes each camera's frames into a temporary mp4 (libsvtav1 ``g=2 crf=30 preset=12
-svtav1-params=fast-decode=0``, or libx264 / libx265 with ``g=2 crf=30``; ``yuv420p``, ``rate=fps``), appends it to
+svtav1-params=fast-decode=0``, or libx264 with ``g=2 crf=30``; ``yuv420p``, ``rate=fps``), appends it to
 a copy of the camera's current mp4 by a packet copy whose offset is the exact tick count of the file so far
 (or starts the next file past ``video_files_size_in_mb``), and writes the new data parquet, episodes parquet,
 ``tasks.parquet``, ``stats.json`` and ``info.json`` under temporary names beside their targets. Only when all of
@@ -187,10 +187,10 @@ _CODEC_ALIASES = {
     "av1": "libsvtav1",
     "h264": "h264",
     "libx264": "h264",
-    "hevc": "hevc",
-    "libx265": "hevc",
 }
-_PYAV_ENCODERS = {"libsvtav1": "libsvtav1", "h264": "libx264", "hevc": "libx265"}
+_PYAV_ENCODERS = {"libsvtav1": "libsvtav1", "h264": "libx264"}
+# Not offered: hevc. PyAV 18's libx265 -> mp4 path fails about every other time on streams of 1-2 frames
+# ("Not yet implemented in FFmpeg, patches welcome" from the muxer), and the study needs AV1 or H.264 only.
 LIBSVTAV1_DEFAULT_PRESET = 12
 
 
@@ -293,6 +293,11 @@ def append_video(existing: Path, episode_mp4: Path, out_path: Path) -> Fraction:
 
     The episode's packets are shifted by the exact tick count where ``existing`` ends. Returns that start
     time in seconds (a Fraction): the episode's ``from_timestamp`` inside the new file.
+
+    Encoders that reorder frames (libx264) start a stream with negative decode timestamps, except for
+    a one-frame stream (dts = pts). Shifted, such a start can reach back to the last dts of ``existing``; the
+    few leading decode timestamps are then raised to stay strictly increasing (FFmpeg's concat demuxer fails
+    there with "non monotonically increasing dts"). Presentation timestamps are never changed.
     """
     head = _stream_span(existing)
     tail = _stream_span(episode_mp4)
@@ -309,12 +314,21 @@ def append_video(existing: Path, episode_mp4: Path, out_path: Path) -> Fraction:
         in_stream = first.streams.video[0]
         out_stream = output.add_stream_from_template(template=in_stream, opaque=True)
         out_stream.time_base = in_stream.time_base
+        last_dts = None
         for container, shift in ((first, 0), (second, offset)):
             for packet in container.demux(container.streams.video[0]):
                 if packet.dts is None:
                     continue
                 packet.pts += shift
-                packet.dts += shift
+                dts = packet.dts + shift
+                if last_dts is not None and dts <= last_dts:
+                    dts = last_dts + 1
+                    if dts > packet.pts:
+                        raise DatasetError(
+                            f"{episode_mp4}: cannot append after {existing}: its decode timestamps reach back "
+                            f"past the previous frames (dts {packet.dts + shift} <= {last_dts}, pts {packet.pts})"
+                        )
+                packet.dts = last_dts = dts
                 packet.stream = out_stream
                 output.mux(packet)
     return head.end_ticks * head.time_base
@@ -497,7 +511,7 @@ class DatasetWriter:
 
         ``root`` must not exist or be an empty folder. With ``overwrite=True`` an existing LeRobot dataset
         there (a folder with ``meta/info.json``) is deleted first; any other non-empty folder is refused.
-        ``video_codec``: ``"libsvtav1"`` (LeRobot's default, alias ``"av1"``), ``"h264"`` or ``"hevc"``.
+        ``video_codec``: ``"libsvtav1"`` (LeRobot's default, alias ``"av1"``) or ``"h264"`` (libx264).
         """
         if isinstance(fps, bool) or not isinstance(fps, (int, np.integer)) or fps <= 0:
             raise DatasetError(f"fps must be a positive int (LeRobot stores an int), got {fps!r}")

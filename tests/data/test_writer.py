@@ -256,8 +256,9 @@ def test_create_rejects_bad_feature_declarations(tmp_path, features, message):
 def test_create_rejects_bad_settings(tmp_path):
     with pytest.raises(DatasetError, match="fps must be a positive int"):
         DatasetWriter.create(tmp_path / "a", fps=7.5, features=tiny_features())
-    with pytest.raises(DatasetError, match="video_codec 'mjpeg'"):
-        DatasetWriter.create(tmp_path / "a", fps=5, features=tiny_features(), video_codec="mjpeg")
+    for codec in ("mjpeg", "hevc"):
+        with pytest.raises(DatasetError, match=f"video_codec '{codec}' is not one of"):
+            DatasetWriter.create(tmp_path / "a", fps=5, features=tiny_features(), video_codec=codec)
     with pytest.raises(DatasetError, match="chunks_size must be a positive int"):
         DatasetWriter.create(tmp_path / "a", fps=5, features=tiny_features(), chunks_size=0)
 
@@ -432,7 +433,7 @@ def test_any_sequence_of_episodes_reads_back_in_order(tmp_path_factory, episodes
     assert ds.stats["observation.state"]["max"][0] == max(10 * e + t for e, t, _ in flat)
 
 
-@pytest.mark.parametrize("codec, canonical, preset", [("av1", "av1", 12), ("libx264", "h264", None), ("hevc", "hevc", None)])
+@pytest.mark.parametrize("codec, canonical, preset", [("av1", "av1", 12), ("libx264", "h264", None)])
 def test_codec_names_and_their_info_block(tmp_path, codec, canonical, preset):
     root = tmp_path / codec
     with DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec=codec) as writer:
@@ -442,3 +443,20 @@ def test_codec_names_and_their_info_block(tmp_path, codec, canonical, preset):
     assert (info["video.height"], info["video.width"], info["video.fps"], info["video.pix_fmt"]) == (16, 16, 5, "yuv420p")
     ds = open_dataset(root)
     assert [round(float(ds.get(i)["observation.images.cam"].mean()) / 10) for i in range(5)] == [0, 1, 2, 0, 1]
+
+
+def test_h264_episode_appended_after_a_one_frame_episode(tmp_path):
+    """A one-frame h264 stream has dts = pts; the next episode's negative leading dts must not collide with it."""
+    root = tmp_path / "h264_short"
+    with DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264") as writer:
+        record(writer, [5, 1, 1, 4])
+    with av.open(str(root / "videos/observation.images.cam/chunk-000/file-000.mp4")) as container:
+        stream = container.streams.video[0]
+        packets = [(p.pts, p.dts) for p in container.demux(stream) if p.dts is not None]
+    dts = [d for _, d in packets]
+    assert all(b > a for a, b in zip(dts, dts[1:])) and all(d <= p for p, d in packets)
+    ticks = int(1 / (5 * stream.time_base))
+    assert sorted(p for p, _ in packets) == [k * ticks for k in range(11)]  # presentation times untouched
+    ds = open_dataset(root)
+    assert [round(float(ds.get(i)["observation.images.cam"].mean()) / 10) for i in range(11)] == [
+        0, 1, 2, 3, 4, 0, 0, 0, 1, 2, 3]
