@@ -1,5 +1,7 @@
 """The policy interface: queue, temporal ensembling and EMA against hand-computed numbers; purity under jit/vmap."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -186,3 +188,20 @@ def test_invalid_execution_configs_are_rejected():
         Execution(ema_alpha=0.0)
     with pytest.raises(PolicyError, match="exceeds the chunk size 4"):
         make_policy(Execution(n_action_steps=5))
+
+
+def test_temporal_ensembling_matches_lerobot_golden():
+    # tests/fixtures/act/lerobot06_temporal_ensembler: ACTTemporalEnsembler(coeff, 10).update(chunk) over 15 calls.
+    golden = np.load(Path(__file__).parents[1] / "fixtures/act/lerobot06_temporal_ensembler/golden.npz")
+    chunks = jnp.asarray(golden["chunks"])  # (15, B=2, S=10, A=3)
+    spec = PolicySpec(image_keys=(), state_dim=1, action_dim=3, chunk_size=10)
+
+    def replay(params, obs):
+        return chunks[obs[OBS_STATE][0, 0].astype(jnp.int32)]
+
+    for name in ("coeff_0p01", "coeff_neg0p1"):
+        coeff = float(golden[f"{name}.coeff"])
+        policy = Policy(replay, {}, spec, Execution(temporal_ensemble_coeff=coeff))
+        policy.reset()
+        actions = [policy.select_action({OBS_STATE: np.full((2, 1), t, np.float32)}) for t in range(15)]
+        np.testing.assert_allclose(np.stack(actions), golden[f"{name}.actions"], rtol=1e-6, atol=1e-6)

@@ -230,3 +230,33 @@ def test_presets_follow_the_study():
     bc = TrainConfig.bc_study()
     assert (bc.optimizer, bc.lr, bc.batch_size, bc.grad_clip_norm, bc.weight_decay) == ("adam", 1e-5, 32, 10.0, 0.0)
     assert bc.early_stopping_patience is not None
+
+
+def test_one_act_preset_step_matches_lerobot_golden():
+    # tests/fixtures/act/lerobot06_tiny/golden.npz "step.*": one lerobot-train update (clip_grad_norm_ 10, AdamW of
+    # the ACT preset) for 18 parameters. The other parameters' gradients enter only through the global norm, so a
+    # stand-in leaf carries the rest of it.
+    from pathlib import Path
+
+    golden = np.load(Path(__file__).parents[1] / "fixtures/act/lerobot06_tiny/golden.npz")
+    names = [k[len("step.grad."):] for k in golden.files if k.startswith("step.grad.")]
+    grads = {name: jnp.asarray(golden[f"step.grad.{name}"]) for name in names}
+    params = {name: jnp.asarray(golden[f"step.param_before.{name}"]) for name in names}
+    known = sum(float(np.sum(np.square(golden[f"step.grad.{name}"], dtype=np.float64))) for name in names)
+    rest = np.sqrt(float(golden["step.grad_norm"]) ** 2 - known)
+    grads["rest"], params["rest"] = jnp.asarray([rest], jnp.float32), jnp.zeros(1, jnp.float32)
+    config = TrainConfig.act_study()
+    assert (config.lr, config.weight_decay, config.grad_clip_norm, *config.betas, config.adam_eps) == pytest.approx(
+        (float(golden["step.lr"]), float(golden["step.weight_decay"]), float(golden["step.grad_clip_norm"]),
+         *map(float, golden["step.betas"]), float(golden["step.eps"])), rel=1e-6)
+    optimizer = make_optimizer(config)
+
+    @jax.jit
+    def one_update(params, grads):
+        updates, _ = optimizer.update(grads, optimizer.init(params), params)
+        return optax.apply_updates(params, updates)
+
+    after = one_update(params, grads)
+    for name in names:
+        np.testing.assert_allclose(after[name], golden[f"step.param_after.{name}"], rtol=1e-6, atol=1e-9,
+                                   err_msg=name)
