@@ -587,16 +587,22 @@ def quantize(colour):
     return jnp.floor(jnp.clip(colour, 0.0, 1.0) * 255.0 + 0.5).astype(jnp.uint8)
 
 
+DEFAULT_PIXELS_PER_PASS = 4096
+
+
 def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *, fovy_deg, height: int, width: int,
-                  light: Light | None = None, geom_rgba=None, shadows: bool = True):
+                  light: Light | None = None, geom_rgba=None, shadows: bool = True,
+                  pixels_per_pass: int | None = DEFAULT_PIXELS_PER_PASS):
     """RGB image (height, width, 3) uint8 of one camera of one world.
 
     geom_xpos (ngeom, 3), geom_xmat (ngeom, 3, 3) or (ngeom, 9): poses of every model geom (mjx/MjData
     fields). cam_pos (3,), cam_xmat (3, 3) or (9,): the camera frame (looks along -z, +y up). fovy_deg:
     vertical field of view. light: ``Light`` (default ``Light.directional()``). geom_rgba: (ngeom, 4) colour
     override (e.g. a randomised ``mjx.Model.geom_rgba``), else the scene's colours. shadows: cast one shadow
-    ray per pixel per light (about doubles the cost). Pure; ``jit`` with height/width/shadows static and
-    ``vmap`` over worlds.
+    ray per pixel per light (about doubles the cost). pixels_per_pass: the image is traced in sequential
+    passes of this many pixels (``lax.map``), which bounds the working memory (about 340 bytes per pixel in
+    flight, times the vmapped worlds) without changing any pixel; None traces all pixels at once. Pure;
+    ``jit`` with height/width/shadows/pixels_per_pass static and ``vmap`` over worlds.
     """
     if height <= 0 or width <= 0:
         raise RenderError(f"image size must be positive, got height={height}, width={width}")
@@ -615,13 +621,26 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
         rgba_drawn = geom_rgba[np.asarray(scene.geom_ids)]
     origin = jnp.asarray(cam_pos, jnp.float32).reshape(1, 3)
     direction = camera_rays(cam_xmat, fovy_deg, height, width)
-    t, idx = _nearest(scene, pos, mat, origin, direction, jnp.float32(scene.znear_m))
-    colour = _shade(scene, pos, mat, light, rgba_drawn, origin, direction, t, idx, shadows=shadows)
-    return quantize(colour).reshape(height, width, 3)
+
+    def trace(direction):
+        t, idx = _nearest(scene, pos, mat, origin, direction, jnp.float32(scene.znear_m))
+        return quantize(_shade(scene, pos, mat, light, rgba_drawn, origin, direction, t, idx, shadows=shadows))
+
+    num_pixels = height * width
+    if pixels_per_pass is not None and pixels_per_pass <= 0:
+        raise RenderError(f"pixels_per_pass must be positive or None, got {pixels_per_pass}")
+    if pixels_per_pass is None or pixels_per_pass >= num_pixels:
+        return trace(direction).reshape(height, width, 3)
+    num_passes = -(-num_pixels // pixels_per_pass)
+    pass_size = -(-num_pixels // num_passes)  # balanced passes, padding under one pass
+    padded = jnp.concatenate([direction, jnp.broadcast_to(direction[:1], (num_passes * pass_size - num_pixels, 3))])
+    rgb = jax.lax.map(trace, padded.reshape(num_passes, pass_size, 3))
+    return rgb.reshape(-1, 3)[:num_pixels].reshape(height, width, 3)
 
 
 def render_cameras(scene: RenderScene, mjx_model, mjx_data, camera_ids: Sequence[int | str], height: int, width: int,
-                   light: Light | None = None, geom_rgba=None, *, shadows: bool = True):
+                   light: Light | None = None, geom_rgba=None, *, shadows: bool = True,
+                   pixels_per_pass: int | None = DEFAULT_PIXELS_PER_PASS):
     """Images (C, height, width, 3) uint8 of the given cameras (ids or names, static) of one world.
 
     Reads ``geom_xpos``, ``geom_xmat``, ``cam_xpos``, ``cam_xmat`` from ``mjx_data`` (an ``mjx.Data`` or
@@ -636,5 +655,6 @@ def render_cameras(scene: RenderScene, mjx_model, mjx_data, camera_ids: Sequence
         cam = scene.camera_id(camera)
         images.append(render_camera(scene, mjx_data.geom_xpos, mjx_data.geom_xmat, mjx_data.cam_xpos[cam],
                                     cam_xmat[cam], fovy_deg=mjx_model.cam_fovy[cam], height=height, width=width,
-                                    light=light, geom_rgba=geom_rgba, shadows=shadows))
+                                    light=light, geom_rgba=geom_rgba, shadows=shadows,
+                                    pixels_per_pass=pixels_per_pass))
     return jnp.stack(images)

@@ -251,6 +251,11 @@ def test_vmap_over_worlds_equals_per_world_renders_and_compiles_once():
     for w in range(num_worlds):
         np.testing.assert_array_equal(images[w], np.asarray(single(geom_xpos[w], geom_xmat[w], lights[w], rgba[w])))
     assert not np.array_equal(images[0], images[1])
+    # tracing the image in passes (bounded memory, padded last pass) changes no pixel
+    in_passes = jax.jit(lambda xpos: render.render_camera(
+        scene, xpos, geom_xmat[0], data.cam_xpos[0], data.cam_xmat[0], fovy_deg=45.0, height=20, width=24,
+        light=lights[0], geom_rgba=rgba[0], shadows=True, pixels_per_pass=7))
+    np.testing.assert_array_equal(np.asarray(in_passes(geom_xpos[0])), images[0])
 
 
 def test_render_cameras_reads_mjx_model_and_data():
