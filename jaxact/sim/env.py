@@ -70,7 +70,7 @@ class EnvConfig:
     control_hz: policy rate; substeps = round(1 / (control_hz * 0.005 s)) physics steps per action.
     episode_steps: control steps of one episode (evaluation horizon, collected episode length).
     top_size_hw, wrist_size_hw: image size (height, width) of each camera.
-    render: False gives a physics-only env (no image keys).
+    render: False gives a physics-only env (no image keys); shadows: hard shadows of the scene light.
     condition: one of CONDITIONS.
     """
 
@@ -79,6 +79,7 @@ class EnvConfig:
     top_size_hw: tuple[int, int] = (96, 128)
     wrist_size_hw: tuple[int, int] = (96, 128)
     render: bool = True
+    shadows: bool = True
     condition: str = "in_distribution"
 
     def __post_init__(self):
@@ -189,7 +190,7 @@ class PickPlaceEnv:
             from jaxact.sim import render  # the pure-JAX ray caster (helper module)
 
             self._render = render
-            self._render_scene = render.RenderScene.from_model(self.mj_model)
+            self._render_scene = render.RenderScene.from_model(self.mj_model, groups=so101.RENDER_GEOM_GROUPS)
 
     # ------------------------------------------------------------------------------------------ properties
     @property
@@ -264,20 +265,26 @@ class PickPlaceEnv:
         """The MJX model of one world (the static model with this world's fields swapped in)."""
         return self.mjx_model.replace(**model_fields)
 
-    def reset(self, rng: jax.Array) -> EnvState:
-        """A new episode: arm at home, cube and bowl placed by the condition. Pure; vmap over ``rng``."""
-        k_cube, k_yaw, k_fields, k_seed, k_next = jax.random.split(rng, 5)
+    def sample_scene(self, rng: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """The condition's random draw for one episode: cube pose (7,) (xyz, quat wxyz) and the model fields."""
+        k_cube, k_yaw, k_fields = jax.random.split(rng, 3)
         if self.config.condition == "position_shift":
             cube_xy = _sample_xy_bands(k_cube, CUBE_SHIFT_BANDS)
         else:
             cube_xy = _sample_xy(k_cube, CUBE_RADIUS_M, CUBE_AZIMUTH_RAD)
         yaw = _uniform(k_yaw, CUBE_YAW_RAD)
         fields, _ = self.sample_model_fields(k_fields, cube_xy)
+        cube_pose = jnp.concatenate([cube_xy, jnp.array([so101.TABLE_Z_M + so101.CUBE_HALF_SIZE_M]),
+                                     jnp.stack([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])])
+        return cube_pose, fields
+
+    def reset(self, rng: jax.Array) -> EnvState:
+        """A new episode: arm at home, cube and bowl placed by the condition. Pure; vmap over ``rng``."""
+        k_scene, k_seed, k_next = jax.random.split(rng, 3)
+        cube_pose, fields = self.sample_scene(k_scene)
         m = self.model_for(fields)
         qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
         qpos = qpos.at[self.arm_qpos_adr].set(jnp.asarray(so101.HOME_QPOS_RAD))
-        cube_pose = jnp.concatenate([cube_xy, jnp.array([so101.TABLE_Z_M + so101.CUBE_HALF_SIZE_M]),
-                                     jnp.stack([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])])
         qpos = qpos.at[self.cube_qpos_adr:self.cube_qpos_adr + 7].set(cube_pose)
         data = mjx.make_data(m)
         data = data.replace(qpos=qpos, ctrl=jnp.asarray(so101.HOME_QPOS_RAD))
@@ -342,8 +349,9 @@ class PickPlaceEnv:
 
     def render_images(self, data: mjx.Data, fields: dict[str, jax.Array]) -> dict[str, jax.Array]:
         """Both cameras of one world, uint8 (H, W, 3) under their dataset keys."""
-        light = {"dir": fields["light_dir"][0], "diffuse": fields["light_diffuse"][0],
-                 "ambient": fields["light_ambient"][0]}
+        light = self._render.Light.from_model(self.mj_model, light_dir=fields["light_dir"],
+                                              light_diffuse=fields["light_diffuse"],
+                                              light_ambient=fields["light_ambient"])
         images = {}
         for key, cam, (height, width) in ((CAMERA_TOP, "top", self.config.top_size_hw),
                                           (CAMERA_WRIST, "wrist", self.config.wrist_size_hw)):
@@ -351,7 +359,7 @@ class PickPlaceEnv:
             images[key] = self._render.render_camera(
                 self._render_scene, data.geom_xpos, data.geom_xmat, data.cam_xpos[cid], data.cam_xmat[cid],
                 fovy_deg=float(self.mj_model.cam_fovy[cid]), height=height, width=width, light=light,
-                geom_rgba=fields["geom_rgba"])
+                geom_rgba=fields["geom_rgba"], shadows=self.config.shadows)
         return images
 
 

@@ -205,7 +205,7 @@ def scene_xml() -> str:
   <option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="pyramidal" iterations="10" ls_iterations="20">
     <flag eulerdamp="disable"/>
   </option>
-  <visual><headlight ambient="0.3 0.3 0.3" diffuse="0.5 0.5 0.5"/></visual>
+  <visual><headlight ambient="0.25 0.25 0.25" diffuse="0.2 0.2 0.2" specular="0 0 0"/></visual>
   <default>
     <default class="servo">
       <joint damping="{JOINT_DAMPING}" frictionloss="{JOINT_FRICTIONLOSS}" armature="{JOINT_ARMATURE}" axis="0 0 1"/>
@@ -233,7 +233,7 @@ def scene_xml() -> str:
 
   <worldbody>
     <light name="top_light" pos="0.2 0 1.2" dir="0 0 -1" directional="true" diffuse="0.7 0.7 0.7"
-           specular="0.1 0.1 0.1" castshadow="false"/>
+           specular="0.1 0.1 0.1" ambient="0.1 0.1 0.1" castshadow="true"/>
     <geom name="table" type="plane" size="0.45 0.45 0.01" pos="0.2 0 {TABLE_Z_M}" contype="{_BIT_TABLE}"
           conaffinity="0" group="1" condim="3" rgba="0.55 0.47 0.38 1"/>
     <camera name="top" pos="{top_x} {top_y} {top_z}" xyaxes="0 -1 0 1 0 0" fovy="{TOP_CAMERA_FOVY_DEG}"/>

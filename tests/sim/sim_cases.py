@@ -1,0 +1,26 @@
+"""Shared sim test cases. ``jaxact.sim.evaluate`` caches compiled rollouts per (config, policy, sizes), so test
+modules that evaluate the same case compile it once per session (MJX compiles slowly on CPU)."""
+
+import functools
+import tempfile
+
+from jaxact.sim import EnvConfig, ScriptedExpert, evaluate
+
+PHYSICS = EnvConfig(render=False)
+RENDERED = EnvConfig(top_size_hw=(60, 80), wrist_size_hw=(24, 32))
+EXPERT_EPISODES = 4
+
+
+@functools.lru_cache(maxsize=None)
+def expert_physics_run(seed: int = 0):
+    """The scripted expert, 4 in-distribution episodes in one batch, physics only."""
+    return evaluate(ScriptedExpert(), num_episodes=EXPERT_EPISODES, seed=seed, batch_size=EXPERT_EPISODES,
+                    env_config=PHYSICS)
+
+
+@functools.lru_cache(maxsize=None)
+def expert_rendered_run():
+    """The scripted expert, 2 episodes with both cameras rendered, videos + summary written to a temp folder."""
+    out_dir = tempfile.mkdtemp(prefix="jaxact_sim_eval_")
+    return evaluate(ScriptedExpert(), num_episodes=2, seed=0, batch_size=2, env_config=RENDERED, out_dir=out_dir,
+                    num_videos=2)
