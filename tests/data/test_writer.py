@@ -453,9 +453,9 @@ def test_h264_episode_appended_after_a_one_frame_episode(tmp_path):
     with av.open(str(root / "videos/observation.images.cam/chunk-000/file-000.mp4")) as container:
         stream = container.streams.video[0]
         packets = [(p.pts, p.dts) for p in container.demux(stream) if p.dts is not None]
+        ticks = int(1 / (5 * stream.time_base))
     dts = [d for _, d in packets]
     assert all(b > a for a, b in zip(dts, dts[1:])) and all(d <= p for p, d in packets)
-    ticks = int(1 / (5 * stream.time_base))
     assert sorted(p for p, _ in packets) == [k * ticks for k in range(11)]  # presentation times untouched
     ds = open_dataset(root)
     assert [round(float(ds.get(i)["observation.images.cam"].mean()) / 10) for i in range(11)] == [
