@@ -52,22 +52,26 @@ def _scene_frames(rng: np.random.Generator, num_frames: int, hw: tuple[int, int]
     """(T, H, W, 3) uint8: a textured static background with two moving objects and sensor noise.
 
     Texture and noise keep the encoded stream (and so the decode cost) closer to a camera's than flat colour.
+    The noise cycles through 8 precomputed fields, so generating the --study dataset stays cheap.
     """
     h, w = hw
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     coarse = rng.uniform(0, 1, (h // 16 + 2, w // 16 + 2, 3)).astype(np.float32)
     texture = np.kron(coarse, np.ones((16, 16, 1), np.float32))[:h, :w]
     background = 60 + 80 * texture + 40 * np.sin(xx / (23 + 7 * camera))[..., None] * np.cos(yy / 31)[..., None]
+    noisy_backgrounds = [
+        np.clip(background + rng.normal(0, 3, (h, w, 1)).astype(np.float32), 0, 255).astype(np.uint8)
+        for _ in range(8)
+    ]
     frames = np.empty((num_frames, h, w, 3), np.uint8)
     for t in range(num_frames):
-        image = background.copy()
+        image = frames[t]
+        image[...] = noisy_backgrounds[t % 8]
         cx = int((0.2 + 0.6 * (0.5 + 0.5 * np.sin(t / 15.0 + camera))) * w)
         cy = int((0.3 + 0.4 * (0.5 + 0.5 * np.cos(t / 20.0))) * h)
         image[max(cy - 40, 0):cy + 40, max(cx - 30, 0):cx + 30] = (220, 40, 40)  # the cube
         gx = int((0.5 + 0.4 * np.sin(t / 9.0)) * w)
         image[: h // 2, max(gx - 15, 0):gx + 15] = (90, 90, 100)  # the arm
-        image += rng.normal(0, 3, (h, w, 1)).astype(np.float32)
-        frames[t] = np.clip(image, 0, 255).astype(np.uint8)
     return frames
 
 
@@ -189,6 +193,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--prefetch", type=int, default=4)
     parser.add_argument("--cache-dir", help="memory-mapped cache files here instead of RAM")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the decode passes (best)")
+    parser.add_argument("--no-stats", action="store_true", help="skip timing loader.norm_stats")
     parser.add_argument("--skip-native", action="store_true", help="skip the native-size loader passes")
     parser.add_argument("--keep", type=Path, help="keep the generated dataset in this folder")
     args = parser.parse_args(argv)
@@ -237,7 +242,7 @@ def main(argv=None) -> dict:
                     first_runs[name].append(first)
                     if repeat == args.repeats - 1:
                         cached[name] = cached_batches(loader, args.batches)
-                        if name == "resized":
+                        if name == "resized" and not args.no_stats:
                             start = time.perf_counter()
                             loader.norm_stats
                             stats_s[name] = time.perf_counter() - start
