@@ -9,8 +9,12 @@ root/data/chunk-000/file-000.parquet                  one row group per episode,
 root/videos/<video_key>/chunk-000/file-000.mp4        episodes concatenated (stream copy), per camera
 ```
 
-Frames are buffered per episode: numeric values in memory, camera frames as raw RGB in a staging file under
-``root/.staging`` (so ``add_frame`` stays cheap), plus each frame strided for the image statistics.
+Camera features are ``dtype: "video"`` (an mp4 per camera, the default of :func:`so101_features`) or
+``dtype: "image"`` (each frame a PNG inside the data parquet, ``struct<bytes, path>`` as ``datasets.Image``).
+
+Frames are buffered per episode: numeric values in memory, camera frames in a staging file under
+``root/.staging`` (raw RGB for video features, so ``add_frame`` stays cheap; PNG for image features), plus
+each frame strided for the image statistics.
 ``save_episode`` encodes each camera's frames into a temporary mp4 (libsvtav1 ``g=2 crf=30 preset=12
 svtav1-params=fast-decode=0``, or libx264 with ``g=2 crf=30``; ``yuv420p``, ``rate=fps``), appends it to
 a copy of the camera's current mp4 by a packet copy whose offset is the exact tick count of the file so far
@@ -40,6 +44,7 @@ import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from copy import deepcopy
+import dataclasses
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -82,6 +87,8 @@ DEFAULT_FEATURES: dict[str, dict] = {
 assert tuple(DEFAULT_FEATURES) == DEFAULT_FEATURE_KEYS
 
 CAMERA_NAMES = ["height", "width", "channels"]
+CAMERA_DTYPES = ("video", "image")  # mp4 per camera / PNG bytes in the data parquet
+PNG_COMPRESSION_LEVEL = 6  # lerobot's compress_level for image features
 _MIB = 1024**2
 
 
@@ -140,26 +147,24 @@ def _normalize_features(features: Mapping[str, Mapping]) -> dict[str, dict]:
         spec["shape"] = shape
         spec.setdefault("names", None)
         dtype = spec["dtype"]
-        if dtype == "video":
+        if dtype in CAMERA_DTYPES:
             if len(shape) != 3 or shape[2] != 3:
-                raise DatasetError(f"feature {key!r}: video shape {shape} must be [height, width, 3]")
-            if shape[0] % 2 or shape[1] % 2:
+                raise DatasetError(f"feature {key!r}: {dtype} shape {shape} must be [height, width, 3]")
+            if dtype == "video" and (shape[0] % 2 or shape[1] % 2):
                 raise DatasetError(f"feature {key!r}: video shape {shape} needs even height and width for yuv420p")
             names = spec["names"]
             if not isinstance(names, (list, tuple)) or len(names) != 3 or names[2] not in ("channel", "channels"):
                 raise DatasetError(
-                    f"feature {key!r}: video names {names!r} must be {CAMERA_NAMES} (LeRobot reads the channel "
+                    f"feature {key!r}: {dtype} names {names!r} must be {CAMERA_NAMES} (LeRobot reads the channel "
                     "axis from names[2])"
                 )
             spec["names"] = list(names)
-        elif dtype == "image":
-            raise DatasetError(f"feature {key!r}: dtype 'image' (PNG in parquet) is not written; declare it 'video'")
         else:
             try:
                 np_dtype = np.dtype(dtype)
             except TypeError as err:
                 raise DatasetError(
-                    f"feature {key!r}: dtype {dtype!r} is not a numpy dtype nor 'video'"
+                    f"feature {key!r}: dtype {dtype!r} is not a numpy dtype nor 'video' / 'image'"
                 ) from err
             if np_dtype.kind not in "biuf" or str(np_dtype) != dtype:
                 raise DatasetError(
@@ -262,6 +267,15 @@ def encode_video(frames: np.ndarray, path: Path, fps: int, encoding: VideoEncodi
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
+
+
+def encode_png(rgb: np.ndarray, compression_level: int = PNG_COMPRESSION_LEVEL) -> bytes:
+    """uint8 (H, W, 3) RGB -> the bytes of a PNG file (FFmpeg's png encoder)."""
+    codec = av.CodecContext.create("png", "w")
+    codec.width, codec.height, codec.pix_fmt = int(rgb.shape[1]), int(rgb.shape[0]), "rgb24"
+    codec.options = {"compression_level": str(compression_level)}
+    packets = codec.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")) + codec.encode(None)
+    return b"".join(bytes(packet) for packet in packets)
 
 
 @dataclass(frozen=True)
@@ -405,7 +419,9 @@ def _size_mb(path: Path) -> float:
 
 
 def _hf_feature(spec: Mapping) -> dict:
-    """The ``datasets`` Features JSON of one non-video feature (``Value`` or fixed-length ``List``)."""
+    """The ``datasets`` Features JSON of one non-video feature (``Value``, fixed-length ``List`` or ``Image``)."""
+    if spec["dtype"] == "image":
+        return {"_type": "Image"}
     value = {"dtype": spec["dtype"], "_type": "Value"}
     if list(spec["shape"]) == [1]:
         return value
@@ -413,6 +429,8 @@ def _hf_feature(spec: Mapping) -> dict:
 
 
 def _arrow_type(spec: Mapping) -> pa.DataType:
+    if spec["dtype"] == "image":
+        return pa.struct([pa.field("bytes", pa.binary()), pa.field("path", pa.string())])
     scalar = pa.from_numpy_dtype(np.dtype(spec["dtype"]))
     if list(spec["shape"]) == [1]:
         return scalar
@@ -469,9 +487,11 @@ class _CameraBuffer:
     """One camera's frames of the episode being recorded."""
 
     staging_path: Path
-    handle: Any  # open binary file of raw (H, W, 3) uint8 frames
+    handle: Any  # open binary file: raw (H, W, 3) uint8 frames (video) or concatenated PNG files (image)
     stats_frames: list  # each frame strided for statistics, (3, h, w) uint8
     num_frames: int = 0
+    num_bytes: int = 0  # bytes in the staging file
+    png_sizes: list = dataclasses.field(default_factory=list)  # image features: bytes of each frame's PNG
 
 
 class DatasetWriter:
@@ -577,8 +597,10 @@ class DatasetWriter:
             "splits": {},
         }
         self._video_keys = [k for k, spec in features.items() if spec["dtype"] == "video"]
+        self._image_keys = [k for k, spec in features.items() if spec["dtype"] == "image"]
+        self._camera_keys = [k for k, spec in features.items() if spec["dtype"] in CAMERA_DTYPES]
         self._user_keys = [k for k in features if k not in DEFAULT_FEATURES]
-        self._numeric_user_keys = [k for k in self._user_keys if features[k]["dtype"] != "video"]
+        self._numeric_user_keys = [k for k in self._user_keys if features[k]["dtype"] not in CAMERA_DTYPES]
         self._data_keys = [k for k, spec in features.items() if spec["dtype"] != "video"]
         hf_features = {"info": {"features": {k: _hf_feature(features[k]) for k in self._data_keys}}}
         # `datasets` adds a 16-hex fingerprint of the table's history; here: one of the features JSON.
@@ -713,24 +735,27 @@ class DatasetWriter:
                 + (f" ({reserved} are set by the writer)" if reserved else "")
             )
         numeric = {k: self._validate_numeric(k, frame[k]) for k in self._numeric_user_keys}
-        images = {k: self._validate_camera(k, frame[k]) for k in self._video_keys}
+        images = {k: self._validate_camera(k, frame[k]) for k in self._camera_keys}
+        encoded = {k: encode_png(images[k]) if k in self._image_keys else np.ascontiguousarray(images[k]).tobytes()
+                   for k in self._camera_keys}
 
-        written: list[tuple[_CameraBuffer, int]] = []
+        touched: list[_CameraBuffer] = []
         try:
-            for key, image in images.items():
+            for key, data in encoded.items():
                 camera = self._cameras.get(key)
                 if camera is None:
                     staging = self._root / STAGING_DIR
                     staging.mkdir(parents=True, exist_ok=True)
-                    path = staging / f"episode-{self._num_episodes:06d}.{key}.rgb"
+                    suffix = "png" if key in self._image_keys else "rgb"
+                    path = staging / f"episode-{self._num_episodes:06d}.{key}.{suffix}"
                     camera = _CameraBuffer(staging_path=path, handle=open(path, "wb"), stats_frames=[])
                     self._cameras[key] = camera
-                written.append((camera, image.nbytes))
-                camera.handle.write(np.ascontiguousarray(image).tobytes())
+                touched.append(camera)
+                camera.handle.write(data)
         except OSError as error:
             # Undo this frame's bytes in every camera touched so that each camera keeps exactly its T frames.
-            for camera, frame_bytes in written:
-                camera.handle.seek(camera.num_frames * frame_bytes)
+            for camera in touched:
+                camera.handle.seek(camera.num_bytes)
                 camera.handle.truncate()
             raise DatasetError(
                 f"add_frame: staging camera frames under {self._root / STAGING_DIR} failed ({error}); the frame "
@@ -740,6 +765,9 @@ class DatasetWriter:
             camera = self._cameras[key]
             camera.stats_frames.append(np.array(stats_lib.downsample_for_stats(image), copy=True))
             camera.num_frames += 1
+            camera.num_bytes += len(encoded[key])
+            if key in self._image_keys:
+                camera.png_sizes.append(len(encoded[key]))
         for key, value in numeric.items():
             self._frame_values[key].append(value)
         self._frame_tasks.append(task)
@@ -775,11 +803,17 @@ class DatasetWriter:
         columns["episode_index"] = np.full(length, episode_index, dtype=np.int64)
         columns["index"] = np.arange(from_index, from_index + length, dtype=np.int64)
         columns["task_index"] = np.array([tasks[t] for t in self._frame_tasks], dtype=np.int64)
+        for key in self._image_keys:
+            camera = self._cameras[key]
+            camera.handle.flush()
+            blob = camera.staging_path.read_bytes()
+            ends = np.cumsum(camera.png_sizes)
+            columns[key] = [blob[end - size:end] for end, size in zip(ends, camera.png_sizes)]
 
         # Per-episode statistics, in feature order (cameras from the strided staged frames).
         episode_stats: dict[str, dict[str, np.ndarray]] = {}
         for key, spec in self._features.items():
-            if spec["dtype"] == "video":
+            if spec["dtype"] in CAMERA_DTYPES:
                 camera = self._cameras[key]
                 picked = [camera.stats_frames[i] for i in stats_lib.image_sample_indices(camera.num_frames)]
                 episode_stats[key] = stats_lib.image_stats_from_samples(np.stack(picked))
@@ -942,6 +976,12 @@ class DatasetWriter:
         arrays = []
         for key in self._data_keys:
             spec = self._features[key]
+            if spec["dtype"] == "image":  # datasets' Image(): struct of the PNG bytes and the frame's file name
+                paths = [f"frame-{t:06d}.png" for t in range(length)]
+                arrays.append(pa.StructArray.from_arrays(
+                    [pa.array(columns[key], pa.binary()), pa.array(paths, pa.string())],
+                    fields=list(self._data_schema.field(key).type)))
+                continue
             values = columns[key].astype(np.dtype(spec["dtype"]))
             if list(spec["shape"]) == [1]:
                 arrays.append(pa.array(values.reshape(length)))

@@ -22,9 +22,11 @@ EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"
 DATA_FILE = "data/chunk-000/file-000.parquet"
 
 
-def write_fixture_source(root, **create_kwargs) -> Path:
+def write_fixture_source(root, camera_dtype="video", **create_kwargs) -> Path:
     """Record B's fixture content (3 episodes, 12/17/9 frames, 2 cameras) with jaxact's writer."""
     features = so101_features({"top": (48, 64), "wrist": (32, 48)})
+    for key in CAMERAS:
+        features[key]["dtype"] = camera_dtype
     episode_index = SOURCE["episode_index"]
     with DatasetWriter.create(root, fps=SOURCE_META["fps"], features=features,
                               robot_type=SOURCE_META["robot_type"], **create_kwargs) as writer:
@@ -66,6 +68,7 @@ def written(tmp_path_factory):
     return {
         "lerobot06_v30_av1": write_fixture_source(base / "av1"),
         "lerobot06_v30_h264": write_fixture_source(base / "h264", video_codec="h264"),
+        "lerobot06_v30_images": write_fixture_source(base / "images", camera_dtype="image"),
     }
 
 
@@ -242,7 +245,7 @@ def test_add_frame_rejects_missing_extra_and_reserved_keys_and_empty_tasks(tmp_p
     ({"timestamp": {"dtype": "float32", "shape": [1]}}, "added by the writer"),
     ({"cam": {"dtype": "video", "shape": [15, 16, 3], "names": ["height", "width", "channels"]}}, "even height and width"),
     ({"cam": {"dtype": "video", "shape": [16, 16, 3], "names": None}}, r"names None must be \['height', 'width', 'channels'\]"),
-    ({"cam": {"dtype": "image", "shape": [16, 16, 3], "names": ["height", "width", "channels"]}}, "declare it 'video'"),
+    ({"cam": {"dtype": "image", "shape": [16, 16], "names": ["height", "width"]}}, r"image shape \[16, 16\] must be"),
     ({"x": {"dtype": "float32", "shape": [2, 3]}}, "must be 1-D"),
     ({"x": {"dtype": "string", "shape": [1]}}, "not a numpy dtype nor 'video'"),
     ({"x": {"dtype": "float32", "shape": [3], "names": ["a"]}}, r"1 names for shape \[3\]"),
@@ -460,3 +463,35 @@ def test_h264_episode_appended_after_a_one_frame_episode(tmp_path):
     ds = open_dataset(root)
     assert [round(float(ds.get(i)["observation.images.cam"].mean()) / 10) for i in range(11)] == [
         0, 1, 2, 3, 4, 0, 0, 0, 1, 2, 3]
+
+
+def test_image_features_match_lerobots_png_in_parquet_layout(written):
+    ours, theirs = written["lerobot06_v30_images"], FIXTURES / "lerobot06_v30_images"
+    for name in ("meta/info.json", "meta/stats.json"):
+        assert json.loads((ours / name).read_text()) == json.loads((theirs / name).read_text()), name
+    assert json.loads((ours / "meta/info.json").read_text())["video_path"] is None
+    assert pq.read_table(ours / EPISODES_FILE).to_pylist() == pq.read_table(theirs / EPISODES_FILE).to_pylist()
+    ours_data, theirs_data = pq.ParquetFile(ours / DATA_FILE), pq.ParquetFile(theirs / DATA_FILE)
+    assert ours_data.schema_arrow.names == theirs_data.schema_arrow.names
+    assert [str(t) for t in ours_data.schema_arrow.types] == [str(t) for t in theirs_data.schema_arrow.types]
+    assert (json.loads(ours_data.schema_arrow.metadata[b"huggingface"])["info"]
+            == json.loads(theirs_data.schema_arrow.metadata[b"huggingface"])["info"])
+    ours_rows, theirs_rows = ours_data.read().to_pylist(), theirs_data.read().to_pylist()
+    for ours_row, theirs_row in zip(ours_rows, theirs_rows, strict=True):
+        for key in ours_row:
+            if key in CAMERAS:  # PNG bytes differ (zlib settings), the file names do not
+                assert ours_row[key]["path"] == theirs_row[key]["path"]
+                assert ours_row[key]["bytes"].startswith(b"\x89PNG\r\n\x1a\n")
+            else:
+                assert ours_row[key] == theirs_row[key], key
+    assert sorted(p.relative_to(ours).as_posix() for p in ours.rglob("*") if p.is_file()) == sorted(
+        p.relative_to(theirs).as_posix() for p in theirs.rglob("*") if p.is_file() and not p.name.startswith("golden_"))
+    # PNG is lossless: the frames read back are the source frames, as lerobot's golden items are.
+    ds = open_dataset(ours)
+    golden = np.load(theirs / "golden_items.npz")
+    for i in range(ds.num_frames):
+        item = ds.get(i, action_horizon=5)
+        for camera in CAMERAS:
+            np.testing.assert_array_equal(item[camera], SOURCE[camera][i])
+            np.testing.assert_array_equal(item[camera], golden[camera][i])
+        np.testing.assert_array_equal(item["action"], golden["action"][i])
