@@ -22,7 +22,8 @@ a copy of the camera's current mp4 by a packet copy whose offset is the exact ti
 ``tasks.parquet``, ``stats.json`` and ``info.json`` under temporary names beside their targets. Only when all of
 them are complete are they renamed into place, ``info.json`` last. A failure before that leaves the dataset as
 it was (the episode stays buffered for a retry); a crash at any point leaves the episodes saved before it
-readable, since no saved file is ever opened for writing in place.
+readable, since no saved file is ever opened for writing in place. :meth:`DatasetWriter.resume` adds episodes to
+a finished dataset in new files after the last ones, as lerobot's ``resume`` does.
 
 Differences from lerobot 0.6.1's own writer, all invisible to its reader: files are rewritten whole at each
 ``save_episode`` instead of kept open (``ParquetWriter`` left open means an unreadable file after a crash);
@@ -494,6 +495,15 @@ class _CameraBuffer:
     png_sizes: list = dataclasses.field(default_factory=list)  # image features: bytes of each frame's PNG
 
 
+def _resume_columns(video_keys: Sequence[str]) -> list[str]:
+    """Episodes-file columns that resuming needs."""
+    columns = ["episode_index", "data/chunk_index", "data/file_index", "dataset_to_index",
+               "meta/episodes/chunk_index", "meta/episodes/file_index"]
+    for key in video_keys:
+        columns += [f"videos/{key}/chunk_index", f"videos/{key}/file_index"]
+    return columns
+
+
 class DatasetWriter:
     """Records episodes into a new LeRobotDataset v3.0 folder. Make one with :meth:`create`.
 
@@ -576,6 +586,100 @@ class DatasetWriter:
         self._write_info()
         return self
 
+    @classmethod
+    def resume(cls, root: str | os.PathLike) -> DatasetWriter:
+        """Reopen a v3.0 dataset (written by this writer or lerobot 0.4+) to record more episodes.
+
+        As lerobot's ``resume``: new episodes go to new data, video and episodes files after the last ones;
+        no file that holds saved episodes is ever written again, so they stay as they are whatever happens.
+        Codec, GOP and CRF come from the cameras' ``info`` blocks. Staging files left by a writer that died
+        mid-episode (``.staging/``, ``.*.tmp``) are removed.
+        """
+        root = Path(root)
+        info_path = root / INFO_PATH
+        try:
+            info = json.loads(info_path.read_text(encoding="utf-8"))
+        except FileNotFoundError as err:
+            raise DatasetError(f"cannot resume {root}: {INFO_PATH} does not exist") from err
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"cannot resume {root}: {info_path} is not valid JSON ({err})") from err
+        if info.get("codebase_version") != CODEBASE_VERSION:
+            raise DatasetError(f"cannot resume {root}: codebase_version {info.get('codebase_version')!r}, the "
+                               f"writer appends to {CODEBASE_VERSION} datasets only")
+        features = info.get("features") or {}
+        has_video = any(spec.get("dtype") == "video" for spec in features.values())
+        for key, allowed in (("data_path", (DATA_PATH,)), ("video_path", (VIDEO_PATH,) if has_video else (VIDEO_PATH, None))):
+            if info.get(key) not in allowed:
+                raise DatasetError(f"cannot resume {root}: {key} is {info.get(key)!r}, expected {allowed[0]!r}")
+        for key, spec in DEFAULT_FEATURES.items():
+            found = features.get(key)
+            if not found or found.get("dtype") != spec["dtype"] or list(found.get("shape", ())) != spec["shape"]:
+                raise DatasetError(f"cannot resume {root}: feature {key!r} is {found!r}, expected {spec}")
+        user = {k: v for k, v in features.items() if k not in DEFAULT_FEATURES}
+        all_features = _normalize_features(user)
+        for key in DEFAULT_FEATURES:  # keep the stored entries (converted datasets add "fps" to them)
+            all_features[key] = deepcopy(features[key])
+
+        encoding = None
+        video_keys = [k for k, spec in all_features.items() if spec["dtype"] == "video"]
+        if video_keys:
+            camera_info = all_features[video_keys[0]].get("info") or {}
+            codec = camera_info.get("video.codec", "libsvtav1")
+            encoding = VideoEncoding.from_name(codec, crf=camera_info.get("video.crf", 30),
+                                               g=camera_info.get("video.g", 2))
+            for key in video_keys[1:]:
+                other = (all_features[key].get("info") or {}).get("video.codec", codec)
+                if _CODEC_ALIASES.get(other) != encoding.vcodec:
+                    raise DatasetError(f"cannot resume {root}: cameras use different codecs ({codec!r}, {other!r})")
+
+        self = object.__new__(cls)
+        self._init_state(root, int(info["fps"]), all_features, info.get("robot_type"), encoding,
+                         int(info.get("chunks_size", DEFAULT_CHUNK_SIZE)),
+                         info.get("data_files_size_in_mb", DEFAULT_DATA_FILE_SIZE_IN_MB),
+                         info.get("video_files_size_in_mb", DEFAULT_VIDEO_FILE_SIZE_IN_MB))
+        self._info.update({k: v for k, v in info.items() if k not in self._info})  # e.g. lerobot's "tools"
+
+        episode_files = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
+        rows = []
+        for path in episode_files:
+            try:
+                rows.extend(pq.read_table(path, columns=_resume_columns(video_keys)).to_pylist())
+            except (pa.ArrowInvalid, KeyError, OSError) as err:
+                raise DatasetError(f"cannot resume {root}: {path} is not a readable episodes file ({err})") from err
+        total_episodes, total_frames = int(info.get("total_episodes", 0)), int(info.get("total_frames", 0))
+        if [r["episode_index"] for r in rows] != list(range(total_episodes)) or (
+            rows and rows[-1]["dataset_to_index"] != total_frames
+        ):
+            raise DatasetError(f"cannot resume {root}: the episodes files hold episodes "
+                               f"{[r['episode_index'] for r in rows]} up to frame "
+                               f"{rows[-1]['dataset_to_index'] if rows else 0}; info.json says {total_episodes} "
+                               f"episodes, {total_frames} frames")
+        if rows:
+            last = rows[-1]
+            self._num_episodes, self._total_frames = total_episodes, total_frames
+            self._data_file, self._data_tables = (last["data/chunk_index"], last["data/file_index"]), None
+            self._meta_file, self._meta_rows = (last["meta/episodes/chunk_index"],
+                                                last["meta/episodes/file_index"]), None
+            self._meta_schema = pq.read_schema(episode_files[-1]).remove_metadata()
+            for key in video_keys:
+                self._video_file[key] = (last[f"videos/{key}/chunk_index"], last[f"videos/{key}/file_index"])
+            self._closed_video_files = set(video_keys)
+            tasks_path = root / TASKS_PATH
+            try:
+                tasks = pq.read_table(tasks_path, columns=["task_index", "task"]).to_pylist()
+            except (FileNotFoundError, pa.ArrowInvalid, KeyError) as err:
+                raise DatasetError(f"cannot resume {root}: {tasks_path} is missing or unreadable ({err})") from err
+            self._tasks = {t["task"]: int(t["task_index"]) for t in sorted(tasks, key=lambda t: t["task_index"])}
+            if sorted(self._tasks.values()) != list(range(len(self._tasks))):
+                raise DatasetError(f"cannot resume {root}: {tasks_path} task_index values are not 0..N-1")
+            self._stats = stats_lib.load_norm_stats(root / STATS_PATH)
+            self._info.update(total_episodes=total_episodes, total_frames=total_frames, total_tasks=len(self._tasks),
+                              splits={"train": f"0:{total_episodes}"})
+        shutil.rmtree(root / STAGING_DIR, ignore_errors=True)
+        for leftover in root.rglob(".*.tmp"):
+            leftover.unlink(missing_ok=True)
+        return self
+
     def _init_state(self, root, fps, features, robot_type, encoding, chunks_size, data_mb, video_mb) -> None:
         self._root = root
         self._fps = fps
@@ -621,8 +725,9 @@ class DatasetWriter:
         self._meta_file: tuple[int, int] | None = None
         self._meta_rows: list[dict] = []
         self._meta_schema: pa.Schema | None = None
-        # Per camera: the (chunk, file) of its current mp4.
+        # Per camera: the (chunk, file) of its current mp4; cameras whose current file must not grow (resume).
         self._video_file: dict[str, tuple[int, int]] = {}
+        self._closed_video_files: set[str] = set()
         self._finalized = False
         self._failure: str | None = None  # why a save_episode failed half-way, if one did
         self._reset_episode_buffer()
@@ -886,6 +991,7 @@ class DatasetWriter:
         self._data_file, self._data_tables, self._data_file_frames = state["data"]
         self._meta_file, self._meta_rows, self._meta_schema = state["meta"]
         self._video_file.update(state["video_files"])
+        self._closed_video_files.clear()
         self._reset_episode_buffer(delete_staging=True)
         return episode_index
 
@@ -939,6 +1045,8 @@ class DatasetWriter:
             current = self._video_file.get(key)
             if current is None:
                 target = (0, 0)
+            elif key in self._closed_video_files:  # resumed: the last file is never appended to
+                target = _next_chunk_file(*current, self._info["chunks_size"])
             else:
                 current_path = self._root / VIDEO_PATH.format(video_key=key, chunk_index=current[0],
                                                               file_index=current[1])
@@ -993,6 +1101,8 @@ class DatasetWriter:
         data_file, tables, file_frames = self._data_file, self._data_tables, self._data_file_frames
         if data_file is None:
             data_file = (0, 0)
+        elif tables is None:  # resumed: the last file is never appended to
+            data_file, tables, file_frames = _next_chunk_file(*data_file, self._info["chunks_size"]), [], 0
         else:
             path = self._root / DATA_PATH.format(chunk_index=data_file[0], file_index=data_file[1])
             size_mb = _size_mb(path)
@@ -1021,6 +1131,8 @@ class DatasetWriter:
         meta_file, rows, schema = self._meta_file, self._meta_rows, self._meta_schema
         if meta_file is None:
             meta_file = (0, 0)
+        elif rows is None:  # resumed: the last file is never appended to
+            meta_file, rows = _next_chunk_file(*meta_file, self._info["chunks_size"]), []
         else:
             path = self._root / EPISODES_PATH.format(chunk_index=meta_file[0], file_index=meta_file[1])
             size_mb = _size_mb(path)
@@ -1042,7 +1154,7 @@ class DatasetWriter:
                 else:
                     fields.append(pa.field(name, pa.int64()))
             schema = pa.schema(fields)
-        if list(row) != schema.names:
+        if sorted(row) != sorted(schema.names):
             raise DatasetError(f"episode {row['episode_index']}: metadata columns changed; expected "
                                f"{schema.names}, got {list(row)}")
         rows = [*rows, row]

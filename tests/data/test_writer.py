@@ -1,6 +1,7 @@
 """jaxact.data.DatasetWriter: v3.0 folders laid out as lerobot 0.6.1 writes them, read back by open_dataset."""
 
 import json
+import shutil
 from pathlib import Path
 
 import av
@@ -495,3 +496,69 @@ def test_image_features_match_lerobots_png_in_parquet_layout(written):
             np.testing.assert_array_equal(item[camera], SOURCE[camera][i])
             np.testing.assert_array_equal(item[camera], golden[camera][i])
         np.testing.assert_array_equal(item["action"], golden["action"][i])
+
+
+def test_resume_appends_episodes_in_new_files_and_leaves_saved_files_untouched(tmp_path):
+    root = tmp_path / "session"
+    with DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264") as writer:
+        record(writer, [4, 3], task="reach")
+    before = _snapshot(root)
+    (root / writer_module.STAGING_DIR).mkdir()
+    (root / writer_module.STAGING_DIR / "episode-000002.observation.images.cam.rgb").write_bytes(b"\0" * 10)
+    with DatasetWriter.resume(root) as writer:
+        assert (writer.num_episodes, writer.num_frames, writer.tasks) == (2, 7, {"reach": 0})
+        for t in range(5):
+            writer.add_frame(tiny_frame(t), task="grasp")
+        assert writer.save_episode() == 2
+        record(writer, [2], task="reach")
+    after = _snapshot(root)
+    for name in ("data/chunk-000/file-000.parquet", EPISODES_FILE,
+                 "videos/observation.images.cam/chunk-000/file-000.mp4"):
+        assert after[name] == before[name], name
+    rows = [r for p in sorted((root / "meta/episodes").glob("*/*.parquet")) for r in pq.read_table(p).to_pylist()]
+    assert [(r["data/file_index"], r["videos/observation.images.cam/file_index"],
+             r["videos/observation.images.cam/from_timestamp"], r["meta/episodes/file_index"]) for r in rows] == [
+        (0, 0, 0.0, 0), (0, 0, 0.8, 0), (1, 1, 0.0, 1), (1, 1, 1.0, 1)]
+    info = json.loads((root / "meta/info.json").read_text())
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"], info["splits"]) == (4, 14, 2, {"train": "0:4"})
+    ds = open_dataset(root)
+    assert ds.episode_lengths.tolist() == [4, 3, 5, 2]
+    assert [ds.episode_task(e) for e in range(4)] == ["reach", "reach", "grasp", "reach"]
+    assert [round(float(ds.get(i)["observation.images.cam"].mean()) / 10) for i in range(14)] == [
+        0, 1, 2, 3, 0, 1, 2, 0, 1, 2, 3, 4, 0, 1]
+    assert ds.stats["index"]["count"].tolist() == [14] and ds.stats["index"]["max"].tolist() == [13.0]
+    assert not (root / writer_module.STAGING_DIR).exists()
+
+
+def test_resume_continues_a_dataset_written_by_lerobot(tmp_path):
+    root = tmp_path / "lerobot_made"
+    shutil.copytree(FIXTURES / "lerobot06_v30_av1", root)
+    with DatasetWriter.resume(root) as writer:
+        for i in range(12):  # episode 0's frames once more
+            frame = {key: SOURCE[key][i] for key in ("observation.state", "action", *CAMERAS)}
+            writer.add_frame(frame, task="pick up the red cube")
+        writer.save_episode()
+    ds = open_dataset(root)
+    golden = np.load(FIXTURES / "lerobot06_v30_av1" / "golden_items.npz")
+    assert ds.episode_lengths.tolist() == [12, 17, 9, 12] and ds.episode_task(3) == "pick up the red cube"
+    for i in (0, 20, 37):  # lerobot's own episodes read as before
+        np.testing.assert_array_equal(ds.get(i)["observation.images.top"], golden["observation.images.top"][i])
+    np.testing.assert_array_equal(ds.get(40)["observation.state"], SOURCE["observation.state"][2])
+    assert json.loads((root / "meta/info.json").read_text())["total_tasks"] == 2
+
+
+def test_resume_refuses_what_it_cannot_continue(tmp_path):
+    with pytest.raises(DatasetError, match="meta/info.json does not exist"):
+        DatasetWriter.resume(tmp_path / "nothing")
+    legacy = tmp_path / "v21"
+    shutil.copytree(FIXTURES / "lerobot03_v21", legacy)
+    with pytest.raises(DatasetError, match="codebase_version 'v2.1'"):
+        DatasetWriter.resume(legacy)
+    broken = tmp_path / "broken"
+    with DatasetWriter.create(broken, fps=5, features=tiny_features(), video_codec="h264") as writer:
+        record(writer, [2])
+    info = json.loads((broken / "meta/info.json").read_text())
+    info["total_episodes"] = 3
+    (broken / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"episodes \[0\].*info.json says 3 episodes"):
+        DatasetWriter.resume(broken)
