@@ -557,6 +557,8 @@ def init_act(rng: jax.Array, config: ACTConfig, backbone_weights: str | os.PathL
     nothing is downloaded: pass the file (``resnet18-f37072fd.pth`` or ``.safetensors``) as ``backbone_weights``.
     Parameter shapes do not depend on the image size, so a small dummy ``image_size`` is used.
     """
+    if backbone_weights is not None and not config.image_keys:
+        raise ACTConfigError(f"backbone_weights={str(backbone_weights)!r} given but the config has no cameras")
     model = ACT(config)
     batch = 1
     state = jnp.zeros((batch, config.state_dim), jnp.float32)
@@ -569,8 +571,6 @@ def init_act(rng: jax.Array, config: ACTConfig, backbone_weights: str | os.PathL
     params = dict(variables["params"])
     constants = dict(variables.get(CONSTANTS, {}))
     if backbone_weights is not None:
-        if not config.image_keys:
-            raise ACTConfigError(f"backbone_weights={backbone_weights!r} given but the config has no cameras")
         backbone = load_torchvision_resnet18(backbone_weights)
         params["backbone"] = backbone["params"]
         constants["backbone"] = backbone[CONSTANTS]
