@@ -60,7 +60,8 @@ class Light:
 
     direction: (L, 3) direction the light travels, for directional lights (need not be unit length).
     position: (L, 3) world position, for point lights.
-    is_point: (L,) bool, True for a point light (uses ``position``), False for directional (``direction``).
+    is_point: L bools (static, a tuple): True for a point light (uses ``position``), False for directional
+    (uses ``direction``; its shadow rays share one direction, which halves their cost).
     diffuse: (L, 3) diffuse RGB intensity; specular: (L, 3) specular RGB intensity.
     cast_shadow: (L,) bool, whether the light casts shadows (when rendering with ``shadows=True``).
     ambient: (3,) ambient RGB intensity, applied once.
@@ -70,7 +71,7 @@ class Light:
 
     direction: jax.Array
     position: jax.Array
-    is_point: jax.Array
+    is_point: tuple[bool, ...] = dataclasses.field(metadata=dict(static=True))
     diffuse: jax.Array
     specular: jax.Array
     cast_shadow: jax.Array
@@ -80,7 +81,7 @@ class Light:
 
     @property
     def num_lights(self) -> int:
-        return int(np.shape(self.diffuse)[-2])
+        return len(self.is_point)
 
     @staticmethod
     def directional(direction: Sequence[float] = (0.3, 0.2, -1.0), *, diffuse: Sequence[float] = (0.7, 0.7, 0.7),
@@ -92,7 +93,7 @@ class Light:
         if not np.linalg.norm(direction) > 0:
             raise RenderError(f"Light.directional: direction must be a non-zero 3-vector, got {direction.tolist()}")
         return Light(direction=jnp.asarray(direction[None]), position=jnp.zeros((1, 3), jnp.float32),
-                     is_point=jnp.zeros((1,), bool), diffuse=jnp.asarray([diffuse], jnp.float32),
+                     is_point=(False,), diffuse=jnp.asarray([diffuse], jnp.float32),
                      specular=jnp.asarray([specular], jnp.float32), cast_shadow=jnp.asarray([cast_shadow]),
                      ambient=jnp.asarray(ambient, jnp.float32),
                      headlight_diffuse=jnp.asarray(headlight_diffuse, jnp.float32),
@@ -105,7 +106,7 @@ class Light:
               headlight_specular: Sequence[float] = (0.0, 0.0, 0.0)) -> Light:
         """One point light at ``position`` (world frame), no distance attenuation, plus an optional headlight."""
         return Light(direction=jnp.asarray([[0.0, 0.0, -1.0]], jnp.float32),
-                     position=jnp.asarray([position], jnp.float32), is_point=jnp.ones((1,), bool),
+                     position=jnp.asarray([position], jnp.float32), is_point=(True,),
                      diffuse=jnp.asarray([diffuse], jnp.float32), specular=jnp.asarray([specular], jnp.float32),
                      cast_shadow=jnp.asarray([cast_shadow]), ambient=jnp.asarray(ambient, jnp.float32),
                      headlight_diffuse=jnp.asarray(headlight_diffuse, jnp.float32),
@@ -153,7 +154,7 @@ class Light:
         directional = int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
         return Light(direction=field("light_dir", light_dir, data.light_xdir),
                      position=field("light_pos", light_pos, data.light_xpos),
-                     is_point=jnp.asarray(mj_model.light_type[active] != directional),
+                     is_point=tuple(bool(t != directional) for t in mj_model.light_type[active]),
                      diffuse=field("light_diffuse", light_diffuse, mj_model.light_diffuse),
                      specular=field("light_specular", light_specular, mj_model.light_specular),
                      cast_shadow=jnp.asarray(mj_model.light_castshadow[active].astype(bool)),
@@ -326,85 +327,93 @@ def _rowdot(a, b):
 
 
 def _safe(x):
-    """x with magnitudes below _TINY replaced by +-_TINY (keeps 1/x finite)."""
-    return jnp.where(jnp.abs(x) < _TINY, jnp.where(x < 0, -_TINY, _TINY), x)
+    """x with magnitudes below _TINY replaced by _TINY (keeps 1/x finite; the slab tests below give the same
+    answer for either sign of a ray component that small)."""
+    return jnp.where(jnp.abs(x) < _TINY, _TINY, x)
+
+
+def _hoist(x):
+    """Materialise a per-geom (1, n) term before the (rays x geoms) fusion, so it is computed once per geom
+    rather than once per ray (XLA would otherwise recompute cheap broadcast operands inside the fusion)."""
+    return jax.lax.optimization_barrier(x) if x.shape[0] == 1 else x
 
 
 def _group_distances(gtype, pos, mat, size, origin, direction, tmin):
     """Entry distance of rays into one type's geoms; inf where missed.
 
-    pos (n, 3), mat (n, 3, 3), size (n, 3); origin and direction (R, 3) or (1, 3), directions unit length.
-    Returns (R, n). Only front-facing entries beyond ``tmin`` count (a ray starting inside a geom misses it).
+    pos (n, 3), mat (n, 3, 3), size (n, 3); origin and direction (R, 3) or (1, 3) (a (1, 3) one is shared by
+    every ray: its per-geom terms are computed once), directions unit length. Returns (R, n). Only
+    front-facing entries beyond ``tmin`` count (a ray starting inside a geom misses it).
     """
     inf = jnp.float32(jnp.inf)
-    oc = tuple(origin[:, None, k] - pos[None, :, k] for k in range(3))  # ray origin relative to geom centre
+    h = _hoist
+    oc = tuple(h(origin[:, None, k] - pos[None, :, k]) for k in range(3))  # ray origin relative to geom centre
     d = tuple(direction[:, None, k] for k in range(3))
-    axis = lambda k: tuple(mat[None, :, j, k] for j in range(3))  # local axis k in world coordinates
+    axis = lambda k: tuple(mat[None, :, j, k] for j in range(3))  # local axis k in world coordinates  # noqa: E731
     s0, s1, s2 = (size[None, :, k] for k in range(3))
 
     if gtype == SPHERE:
         b = _dot(d, oc)
-        disc = b * b - (_dot(oc, oc) - s0 * s0)
+        disc = b * b - h(_dot(oc, oc) - s0 * s0)
         t = -b - jnp.sqrt(jnp.maximum(disc, 0.0))
         return jnp.where((disc >= 0) & (t > tmin), t, inf)
 
     if gtype in (CAPSULE, CYLINDER):
         z = axis(2)
-        dz, oz = _dot(d, z), _dot(oc, z)
-        b_full, c_full = _dot(d, oc), _dot(oc, oc)
-        a_xy = jnp.maximum(1.0 - dz * dz, 0.0)
+        dz, oz = h(_dot(d, z)), h(_dot(oc, z))
+        b_full, c_full = _dot(d, oc), h(_dot(oc, oc))
+        a_xy = h(jnp.maximum(1.0 - dz * dz, 0.0))
+        parallel = a_xy < 1e-9
+        inv_a = h(1.0 / jnp.where(parallel, 1.0, a_xy))
         b_xy = b_full - dz * oz
-        c_xy = c_full - oz * oz - s0 * s0
+        c_xy = h(c_full - oz * oz - s0 * s0)
         disc = b_xy * b_xy - a_xy * c_xy
         sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-        parallel = a_xy < 1e-9
         if gtype == CAPSULE:
-            t_side = (-b_xy - sq) / jnp.where(parallel, 1.0, a_xy)
-            t_side = jnp.where((disc >= 0) & ~parallel & (jnp.abs(oz + t_side * dz) <= s1) & (t_side > tmin),
-                               t_side, inf)
-            t = t_side
+            t_side = (-b_xy - sq) * inv_a
+            t = jnp.where((disc >= 0) & ~parallel & (jnp.abs(oz + t_side * dz) <= s1) & (t_side > tmin), t_side, inf)
             for sign in (1.0, -1.0):  # the end spheres at local z = +-half-length
                 b_cap = b_full - sign * s1 * dz
-                disc_cap = b_cap * b_cap - (c_full - 2.0 * sign * s1 * oz + s1 * s1 - s0 * s0)
+                disc_cap = b_cap * b_cap - h(c_full - 2.0 * sign * s1 * oz + s1 * s1 - s0 * s0)
                 t_cap = -b_cap - jnp.sqrt(jnp.maximum(disc_cap, 0.0))
                 t = jnp.minimum(t, jnp.where((disc_cap >= 0) & (t_cap > tmin), t_cap, inf))
             return t
-        a_safe = jnp.where(parallel, 1.0, a_xy)
-        t_in = jnp.where(parallel, -inf, (-b_xy - sq) / a_safe)
-        t_out = jnp.where(parallel, inf, (-b_xy + sq) / a_safe)
+        t_in = jnp.where(parallel, -inf, (-b_xy - sq) * inv_a)
+        t_out = jnp.where(parallel, inf, (-b_xy + sq) * inv_a)
         radial_ok = jnp.where(parallel, c_xy <= 0, disc >= 0)
-        inv_dz = 1.0 / _safe(dz)
-        tz1, tz2 = (-s1 - oz) * inv_dz, (s1 - oz) * inv_dz
+        inv_dz = h(1.0 / _safe(dz))
+        tz1, tz2 = h(-s1 - oz) * inv_dz, h(s1 - oz) * inv_dz
         near = jnp.maximum(t_in, jnp.minimum(tz1, tz2))
         far = jnp.minimum(t_out, jnp.maximum(tz1, tz2))
         return jnp.where(radial_ok & (near <= far) & (near > tmin), near, inf)
 
     if gtype == PLANE:
         z = axis(2)
-        dn, on = _dot(d, z), _dot(oc, z)
-        t = -on / _safe(dn)
+        dn = h(_dot(d, z))
+        t = -h(_dot(oc, z)) * h(1.0 / _safe(dn))
         ok = (dn < -_TINY) & (t > tmin)
         for k, half in ((0, s0), (1, s1)):
             a = axis(k)
-            coord = _dot(oc, a) + t * _dot(d, a)
+            coord = h(_dot(oc, a)) + t * h(_dot(d, a))
             ok &= (half <= 0) | (jnp.abs(coord) <= half)
         return jnp.where(ok, t, inf)
 
     # box and ellipsoid need the full local frame
-    lo = tuple(_dot(oc, axis(k)) for k in range(3))
-    ld = tuple(_dot(d, axis(k)) for k in range(3))
+    lo = tuple(h(_dot(oc, axis(k))) for k in range(3))
+    ld = tuple(h(_dot(d, axis(k))) for k in range(3))
     if gtype == ELLIPSOID:
-        lo = (lo[0] / s0, lo[1] / s1, lo[2] / s2)
-        ld = (ld[0] / s0, ld[1] / s1, ld[2] / s2)
-        a, b, c = _dot(ld, ld), _dot(ld, lo), _dot(lo, lo) - 1.0
+        inv_s = (h(1.0 / s0), h(1.0 / s1), h(1.0 / s2))
+        lo = tuple(h(lo[k] * inv_s[k]) for k in range(3))
+        ld = tuple(h(ld[k] * inv_s[k]) for k in range(3))
+        a, b, c = h(_dot(ld, ld)), _dot(ld, lo), h(_dot(lo, lo) - 1.0)
         disc = b * b - a * c
-        t = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / a
+        t = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) * h(1.0 / a)
         return jnp.where((disc >= 0) & (t > tmin), t, inf)
     if gtype == BOX:
         near, far = None, None
         for k, half in enumerate((s0, s1, s2)):
-            inv = 1.0 / _safe(ld[k])
-            t1, t2 = (-half - lo[k]) * inv, (half - lo[k]) * inv
+            inv = h(1.0 / _safe(ld[k]))
+            t1, t2 = h(-half - lo[k]) * inv, h(half - lo[k]) * inv
             lo_t, hi_t = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
             near = lo_t if near is None else jnp.maximum(near, lo_t)
             far = hi_t if far is None else jnp.minimum(far, hi_t)
@@ -412,13 +421,19 @@ def _group_distances(gtype, pos, mat, size, origin, direction, tmin):
     raise RenderError(f"unsupported geom type {gtype}")
 
 
-def _nearest(scene: RenderScene, pos, mat, origin, direction, tmin, *, with_index=True, skip_planes=False):
-    """Nearest entry over all drawn geoms: (distance (R,), drawn index (R,) int32 or None); inf where missed."""
+def _nearest(scene: RenderScene, pos, mat, origin, direction, tmin, *, visible=None, with_index=True,
+             skip_planes=False):
+    """Nearest entry over the drawn geoms: (distance (R,), drawn index (R,) int32 or None); inf where missed.
+
+    visible: optional (D,) bool, False hides a drawn geom (e.g. alpha 0 in a per-world colour override).
+    """
     best_t, best_i = None, None
     for gtype, start, stop in scene.groups:
         if skip_planes and gtype == PLANE:
             continue
         t = _group_distances(gtype, pos[start:stop], mat[start:stop], scene.size[start:stop], origin, direction, tmin)
+        if visible is not None:
+            t = jnp.where(visible[None, start:stop], t, jnp.inf)
         group_t = jnp.min(t, axis=1)
         group_i = (jnp.argmin(t, axis=1).astype(jnp.int32) + start) if with_index else None
         if best_t is None:
@@ -428,7 +443,7 @@ def _nearest(scene: RenderScene, pos, mat, origin, direction, tmin, *, with_inde
             best_t = jnp.where(closer, group_t, best_t)
             best_i = jnp.where(closer, group_i, best_i) if with_index else None
     if best_t is None:  # every group skipped
-        best_t = jnp.full(direction.shape[:1], jnp.inf, jnp.float32)
+        best_t = jnp.full((max(origin.shape[0], direction.shape[0]),), jnp.inf, jnp.float32)
     return best_t, best_i
 
 
@@ -540,7 +555,8 @@ def _texture_rgb(scene: RenderScene, idx, local, gtype):
     return jnp.where(use, texel, 1.0)
 
 
-def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direction, t, idx, *, shadows: bool):
+def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direction, t, idx, *, shadows: bool,
+           visible=None):
     """Linear RGB (R, 3) in [0, 1] of each ray's nearest hit; background where missed."""
     hit = jnp.isfinite(t)
     t_safe = jnp.where(hit, t, 0.0)
@@ -559,24 +575,26 @@ def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direc
     specular_sum = light.headlight_specular * spec_strength * jnp.power(n_dot_view, exponent)
     shadow_origin = points + _SHADOW_BIAS_M * normal
     for i in range(light.num_lights):
-        to_light_point = light.position[i] - points
-        dist_point = jnp.sqrt(_rowdot(to_light_point, to_light_point))
-        to_light_dir = jnp.broadcast_to(-light.direction[i], points.shape)
-        to_light = jnp.where(light.is_point[i], to_light_point / jnp.maximum(dist_point, _TINY),
-                             to_light_dir / jnp.sqrt(_dot(light.direction[i], light.direction[i])))
+        if light.is_point[i]:
+            to_light = light.position[i] - points
+            dist = jnp.sqrt(_rowdot(to_light, to_light))
+            to_light, t_max = to_light / jnp.maximum(dist, _TINY), dist[:, 0]
+        else:  # one direction for every pixel: (1, 3)
+            to_light = -light.direction[i][None] / jnp.sqrt(_dot(light.direction[i], light.direction[i]))
+            t_max = jnp.inf
         lambert = jnp.maximum(_rowdot(normal, to_light), 0.0)
         half = to_light - direction
         half = half / jnp.maximum(jnp.sqrt(_rowdot(half, half)), _TINY)
         n_dot_h = jnp.maximum(_rowdot(normal, half), 0.0)
         spec = jnp.where(lambert > 0, spec_strength * jnp.power(n_dot_h, exponent), 0.0)
-        visible = jnp.ones_like(lambert)
+        lit = jnp.ones_like(lambert)
         if shadows:
-            t_block, _ = _nearest(scene, pos, mat, shadow_origin, to_light, 0.0, with_index=False, skip_planes=True)
-            t_max = jnp.where(light.is_point[i], dist_point[:, 0], jnp.inf)
+            t_block, _ = _nearest(scene, pos, mat, shadow_origin, to_light, 0.0, visible=visible, with_index=False,
+                                  skip_planes=True)
             blocked = (t_block < t_max) & light.cast_shadow[i]
-            visible = jnp.where(blocked[:, None], 0.0, 1.0)
-        diffuse_sum = diffuse_sum + light.diffuse[i] * lambert * visible
-        specular_sum = specular_sum + light.specular[i] * spec * visible
+            lit = jnp.where(blocked[:, None], 0.0, 1.0)
+        diffuse_sum = diffuse_sum + light.diffuse[i] * lambert * lit
+        specular_sum = specular_sum + light.specular[i] * spec * lit
     emission = scene.emission[idx][:, None]
     colour = base * (diffuse_sum + emission) + specular_sum
     return jnp.where(hit[:, None], colour, scene.background)
@@ -598,7 +616,8 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
     geom_xpos (ngeom, 3), geom_xmat (ngeom, 3, 3) or (ngeom, 9): poses of every model geom (mjx/MjData
     fields). cam_pos (3,), cam_xmat (3, 3) or (9,): the camera frame (looks along -z, +y up). fovy_deg:
     vertical field of view. light: ``Light`` (default ``Light.directional()``). geom_rgba: (ngeom, 4) colour
-    override (e.g. a randomised ``mjx.Model.geom_rgba``), else the scene's colours. shadows: cast one shadow
+    override (e.g. a randomised ``mjx.Model.geom_rgba``), else the scene's colours; alpha 0 hides a geom
+    (no pixel, no shadow), any other alpha draws it opaque. shadows: cast one shadow
     ray per pixel per light (about doubles the cost). pixels_per_pass: the image is traced in sequential
     passes of this many pixels (``lax.map``), which bounds the working memory (about 340 bytes per pixel in
     flight, times the vmapped worlds) without changing any pixel; None traces all pixels at once. Pure;
@@ -611,6 +630,7 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
         raise RenderError(f"light must be a jaxact.sim.render.Light, got {type(light).__name__}; build one from "
                           f"model light fields with Light.from_model(mj_model, light_dir=..., light_diffuse=...)")
     pos, mat = _drawn_poses(scene, geom_xpos, geom_xmat)
+    visible = None  # every drawn geom
     if geom_rgba is None:
         rgba_drawn = scene.rgba
     else:
@@ -619,12 +639,14 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
             raise RenderError(f"geom_rgba has shape {geom_rgba.shape}; expected ({scene.ngeom}, 4), one RGBA per "
                               f"model geom")
         rgba_drawn = geom_rgba[np.asarray(scene.geom_ids)]
+        visible = rgba_drawn[:, 3] > 0
     origin = jnp.asarray(cam_pos, jnp.float32).reshape(1, 3)
     direction = camera_rays(cam_xmat, fovy_deg, height, width)
 
     def trace(direction):
-        t, idx = _nearest(scene, pos, mat, origin, direction, jnp.float32(scene.znear_m))
-        return quantize(_shade(scene, pos, mat, light, rgba_drawn, origin, direction, t, idx, shadows=shadows))
+        t, idx = _nearest(scene, pos, mat, origin, direction, jnp.float32(scene.znear_m), visible=visible)
+        return quantize(_shade(scene, pos, mat, light, rgba_drawn, origin, direction, t, idx, shadows=shadows,
+                               visible=visible))
 
     num_pixels = height * width
     if pixels_per_pass is not None and pixels_per_pass <= 0:

@@ -214,11 +214,17 @@ def test_point_light_lambert_and_checker_texture():
     assert image[15, 15, 0] > image[4, 4, 0] > 0
 
 
-def test_geom_rgba_override_recolours_and_alpha_hides_nothing_else():
-    model, data = _model('<geom type="sphere" size="0.1" pos="0 0 0" rgba="1 0 0 1"/><camera name="cam" pos="0 0 1"/>')
-    recoloured = np.array([[0.0, 0.0, 1.0, 1.0]], np.float32)
-    image = _render(model, data, "cam", 16, 16, geom_rgba=recoloured)
-    assert image[8, 8, 2] > 200 and image[8, 8, 0] == 0
+def test_geom_rgba_override_recolours_and_alpha_zero_hides_geom_and_its_shadow():
+    model, data = _model('<geom type="plane" size="1 1 0.1" rgba="0.5 0.5 0.5 1"/>'
+                         '<geom type="sphere" size="0.1" pos="0 0 0.3" rgba="1 0 0 1"/><camera name="cam" pos="0 0 1"/>')
+    light = Light.directional((0.0, 0.0, -1.0), specular=(0.0, 0.0, 0.0), ambient=(0.2, 0.2, 0.2))
+    recoloured = np.array([[0.5, 0.5, 0.5, 1.0], [0.0, 0.0, 1.0, 1.0]], np.float32)
+    image = _render(model, data, "cam", 16, 16, light=light, shadows=True, geom_rgba=recoloured)
+    assert image[8, 8, 2] > 150 and image[8, 8, 0] == 0
+    hidden = recoloured.copy()
+    hidden[1, 3] = 0.0
+    floor_only = _render(model, data, "cam", 16, 16, light=light, shadows=True, geom_rgba=hidden)
+    np.testing.assert_array_equal(floor_only, np.full((16, 16, 3), round(0.5 * 0.9 * 255)))  # lit, unshadowed
 
 
 def test_vmap_over_worlds_equals_per_world_renders_and_compiles_once():
@@ -286,7 +292,7 @@ def test_light_from_model_and_per_world_overrides():
                       '<visual><headlight ambient="0.1 0.1 0.1" diffuse="0.3 0.3 0.3" specular="0 0 0"/></visual>')
     light = Light.from_model(model)
     np.testing.assert_allclose(light.direction[0], [0, 0.6, -0.8], atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(light.is_point), [False, True])
+    assert light.is_point == (False, True)
     np.testing.assert_allclose(light.ambient, [0.15, 0.15, 0.15], atol=1e-6)
     np.testing.assert_allclose(light.headlight_diffuse, [0.3, 0.3, 0.3])
     new_diffuse = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)
