@@ -685,8 +685,11 @@ class LeRobotDataset:
                     )
                 if info.duration_s is None:
                     continue
+                # An episode's last frame starts at its end - 1/fps and must start inside the stream. (An h264
+                # file appended after one-frame episodes has decode times one frame behind its presentation
+                # times, and its stream duration, counted in decode time, ends at the last frame's start.)
                 latest = positions[int(np.argmax(ends[positions]))]
-                if ends[latest] > info.duration_s + 1.0 / self.fps:
+                if ends[latest] > info.duration_s + 1.0 / self.fps + self.tolerance_s:
                     raise DatasetError(
                         f"{path}: lasts {info.duration_s:.6f} s, but episode {int(self.episode_indices[latest])} "
                         f"of {key!r} ends at {float(ends[latest]):.6f} s in it; the file may be truncated"

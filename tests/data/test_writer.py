@@ -466,6 +466,21 @@ def test_h264_episode_appended_after_a_one_frame_episode(tmp_path):
         0, 1, 2, 3, 4, 0, 0, 0, 1, 2, 3]
 
 
+def test_h264_file_whose_decode_times_lag_after_one_frame_episodes_opens(tmp_path):
+    """Found by the property test: after two one-frame h264 episodes the file's decode times run one frame behind
+    its presentation times, so its stream duration (1.4 s) ends where the last frame (t=1.4 s) starts; the
+    reader must not call that file truncated, and every frame reads back."""
+    root = tmp_path / "h264_lag"
+    with DatasetWriter.create(root, fps=5, features=tiny_features(), video_codec="h264") as writer:
+        record(writer, [1, 1, 6])
+    with av.open(str(root / "videos/observation.images.cam/chunk-000/file-000.mp4")) as container:
+        stream = container.streams.video[0]
+        assert float(stream.duration * stream.time_base) == pytest.approx(1.4)
+    ds = open_dataset(root)
+    assert [round(float(ds.get(i)["observation.images.cam"].mean()) / 10) for i in range(8)] == [
+        0, 0, 0, 1, 2, 3, 4, 5]
+
+
 def test_image_features_match_lerobots_png_in_parquet_layout(written):
     ours, theirs = written["lerobot06_v30_images"], FIXTURES / "lerobot06_v30_images"
     for name in ("meta/info.json", "meta/stats.json"):
