@@ -120,7 +120,7 @@ class Light:
         Directional lights stay directional; spot and point lights become point lights (no cone, no
         attenuation). Ambient is the headlight's ambient plus every active light's; the headlight
         (``visual/headlight``, when active) shines along each camera's view direction. A model without
-        active lights gets ``Light.directional()`` (plus its headlight).
+        active lights gets only its headlight, as in MuJoCo.
 
         The keyword arrays (nlight, 3), e.g. a world's randomised ``mjx.Model`` fields, replace the model's
         values (they may be traced: this is jit/vmap-able); ``light_dir``/``light_pos`` overrides are only
@@ -131,8 +131,11 @@ class Light:
         head_diffuse = np.asarray(head.diffuse, np.float32) * head_on
         head_specular = np.asarray(head.specular, np.float32) * head_on
         active = np.asarray([i for i in range(mj_model.nlight) if mj_model.light_active[i]], np.int64)
-        if active.size == 0:
-            return Light.directional(headlight_diffuse=head_diffuse, headlight_specular=head_specular)
+        if active.size == 0:  # as in MuJoCo: only the headlight
+            none3 = jnp.zeros((0, 3), jnp.float32)
+            return Light(direction=none3, position=none3, is_point=(), diffuse=none3, specular=none3,
+                         cast_shadow=jnp.zeros((0,), bool), ambient=jnp.asarray(head.ambient * head_on, jnp.float32),
+                         headlight_diffuse=jnp.asarray(head_diffuse), headlight_specular=jnp.asarray(head_specular))
         data = mujoco.MjData(mj_model)
         mujoco.mj_forward(mj_model, data)
 

@@ -157,6 +157,25 @@ def test_geometry_matches_mujoco_renderer_segmentation(camera):
     assert np.mean(geom_id == reference) >= 0.995  # measured 0.9990 / 0.9993: silhouette pixels only
 
 
+def test_plane_textures_map_as_in_mujoco_renderer():
+    fixtures = np.load(FIXTURES)
+    model = mujoco.MjModel.from_xml_string(str(fixtures["texture_xml"]))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    height, width = int(fixtures["height"]), int(fixtures["width"])
+    light = Light.from_model(model)  # no model light: MuJoCo's headlight only (ambient 1 here)
+    assert light.num_lights == 0
+    image = _render(model, data, "top", height, width, light=light).astype(int)
+    reference = fixtures["mujoco_rgb_texture_top"].astype(int)
+    # away from edges (where OpenGL filters and multisamples) the texels agree
+    padded = np.pad(reference, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    windows = np.stack([padded[i:i + height, j:j + width] for i in range(3) for j in range(3)])
+    interior = np.all(np.abs(windows - reference).max(-1) <= 3, axis=0)
+    assert interior.mean() > 0.45  # measured 0.52
+    assert np.abs(image - reference).max(-1)[interior].max() <= 3
+    assert len(np.unique(reference[interior], axis=0)) >= 3  # both checker colours and the background
+
+
 # ------------------------------------------------------------------------------------- visibility and shading
 
 
