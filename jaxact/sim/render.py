@@ -613,7 +613,7 @@ DEFAULT_PIXELS_PER_PASS = 4096
 
 def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *, fovy_deg, height: int, width: int,
                   light: Light | None = None, geom_rgba=None, shadows: bool = True,
-                  pixels_per_pass: int | None = DEFAULT_PIXELS_PER_PASS):
+                  pixels_per_pass: int | None = DEFAULT_PIXELS_PER_PASS, supersample: int = 1):
     """RGB image (height, width, 3) uint8 of one camera of one world.
 
     geom_xpos (ngeom, 3), geom_xmat (ngeom, 3, 3) or (ngeom, 9): poses of every model geom (mjx/MjData
@@ -623,8 +623,10 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
     (no pixel, no shadow), any other alpha draws it opaque. shadows: cast one shadow
     ray per pixel per light (about doubles the cost). pixels_per_pass: the image is traced in sequential
     passes of this many pixels (``lax.map``), which bounds the working memory (about 340 bytes per pixel in
-    flight, times the vmapped worlds) without changing any pixel; None traces all pixels at once. Pure;
-    ``jit`` with height/width/shadows/pixels_per_pass static and ``vmap`` over worlds.
+    flight, times the vmapped worlds) without changing any pixel; None traces all pixels at once (passes
+    count rays, i.e. supersampled pixels). supersample: s traces s x s rays per pixel and averages them
+    (anti-aliased edges, s**2 times the cost). Pure; ``jit`` with height/width/shadows/pixels_per_pass/
+    supersample static and ``vmap`` over worlds.
     """
     if height <= 0 or width <= 0:
         raise RenderError(f"image size must be positive, got height={height}, width={width}")
@@ -643,29 +645,41 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
                               f"model geom")
         rgba_drawn = geom_rgba[np.asarray(scene.geom_ids)]
         visible = rgba_drawn[:, 3] > 0
+    if supersample < 1:
+        raise RenderError(f"supersample must be a positive number of samples per pixel side, got {supersample}")
+    if pixels_per_pass is not None and pixels_per_pass <= 0:
+        raise RenderError(f"pixels_per_pass must be positive or None, got {pixels_per_pass}")
     origin = jnp.asarray(cam_pos, jnp.float32).reshape(1, 3)
-    direction = camera_rays(cam_xmat, fovy_deg, height, width)
+    # the centres of a grid `supersample` times finer are the stratified sub-samples of each pixel
+    fine_height, fine_width = height * supersample, width * supersample
+    direction = camera_rays(cam_xmat, fovy_deg, fine_height, fine_width)
 
     def trace(direction):
         t, idx = _nearest(scene, pos, mat, origin, direction, jnp.float32(scene.znear_m), visible=visible)
-        return quantize(_shade(scene, pos, mat, light, rgba_drawn, origin, direction, t, idx, shadows=shadows,
-                               visible=visible))
+        return _shade(scene, pos, mat, light, rgba_drawn, origin, direction, t, idx, shadows=shadows, visible=visible)
 
-    num_pixels = height * width
-    if pixels_per_pass is not None and pixels_per_pass <= 0:
-        raise RenderError(f"pixels_per_pass must be positive or None, got {pixels_per_pass}")
-    if pixels_per_pass is None or pixels_per_pass >= num_pixels:
-        return trace(direction).reshape(height, width, 3)
-    num_passes = -(-num_pixels // pixels_per_pass)
-    pass_size = -(-num_pixels // num_passes)  # balanced passes, padding under one pass
-    padded = jnp.concatenate([direction, jnp.broadcast_to(direction[:1], (num_passes * pass_size - num_pixels, 3))])
-    rgb = jax.lax.map(trace, padded.reshape(num_passes, pass_size, 3))
-    return rgb.reshape(-1, 3)[:num_pixels].reshape(height, width, 3)
+    num_rays = fine_height * fine_width
+    if pixels_per_pass is None or pixels_per_pass >= num_rays:
+        colour = trace(direction)
+    else:
+        num_passes = -(-num_rays // pixels_per_pass)
+        pass_size = -(-num_rays // num_passes)  # balanced passes, padding under one pass
+        padded = jnp.concatenate([direction, jnp.broadcast_to(direction[:1], (num_passes * pass_size - num_rays, 3))])
+        colour = jax.lax.map(trace, padded.reshape(num_passes, pass_size, 3)).reshape(-1, 3)[:num_rays]
+    if supersample == 1:
+        return quantize(colour).reshape(height, width, 3)
+    # box filter, summed in a fixed order (clamped per sample first, as a display would)
+    blocks = jnp.clip(colour, 0.0, 1.0).reshape(height, supersample, width, supersample, 3)
+    total = None
+    for i in range(supersample):
+        for j in range(supersample):
+            total = blocks[:, i, :, j] if total is None else total + blocks[:, i, :, j]
+    return quantize(total * (1.0 / supersample ** 2))
 
 
 def render_cameras(scene: RenderScene, mjx_model, mjx_data, camera_ids: Sequence[int | str], height: int, width: int,
                    light: Light | None = None, geom_rgba=None, *, shadows: bool = True,
-                   pixels_per_pass: int | None = DEFAULT_PIXELS_PER_PASS):
+                   pixels_per_pass: int | None = DEFAULT_PIXELS_PER_PASS, supersample: int = 1):
     """Images (C, height, width, 3) uint8 of the given cameras (ids or names, static) of one world.
 
     Reads ``geom_xpos``, ``geom_xmat``, ``cam_xpos``, ``cam_xmat`` from ``mjx_data`` (an ``mjx.Data`` or
@@ -681,5 +695,5 @@ def render_cameras(scene: RenderScene, mjx_model, mjx_data, camera_ids: Sequence
         images.append(render_camera(scene, mjx_data.geom_xpos, mjx_data.geom_xmat, mjx_data.cam_xpos[cam],
                                     cam_xmat[cam], fovy_deg=mjx_model.cam_fovy[cam], height=height, width=width,
                                     light=light, geom_rgba=geom_rgba, shadows=shadows,
-                                    pixels_per_pass=pixels_per_pass))
+                                    pixels_per_pass=pixels_per_pass, supersample=supersample))
     return jnp.stack(images)

@@ -127,6 +127,21 @@ def test_sphere_appears_where_the_pinhole_projection_says_with_its_colour():
     np.testing.assert_allclose(image[int(row), int(col)], [204, 102, 51], atol=2)
 
 
+def test_supersampling_averages_the_sub_pixel_grid():
+    model, data = _model('<geom type="sphere" size="0.05" pos="0.02 0.01 0" rgba="0.8 0.4 0.2 1"/>'
+                         '<camera name="cam" pos="0 0 0.5" fovy="40"/>')
+    unlit = Light.directional(diffuse=(0.0, 0.0, 0.0), specular=(0.0, 0.0, 0.0), ambient=(1.0, 1.0, 1.0))
+    scene = RenderScene.from_model(model)
+    smooth = np.asarray(jax.jit(lambda: render.render_camera(
+        scene, data.geom_xpos, data.geom_xmat, data.cam_xpos[0], data.cam_xmat[0], fovy_deg=40.0, height=12,
+        width=16, light=unlit, shadows=False, supersample=2))())
+    fine = _render(model, data, "cam", 24, 32, light=unlit).astype(float)
+    assert len(np.unique(fine.reshape(-1, 3), axis=0)) == 2  # sphere colour or background, nothing between
+    block_mean = fine.reshape(12, 2, 16, 2, 3).mean(axis=(1, 3))
+    np.testing.assert_allclose(smooth, block_mean, atol=1.0)  # block means of the fine image (+- rounding)
+    assert len(np.unique(smooth.reshape(-1, 3), axis=0)) > 2  # partly covered edge pixels
+
+
 def test_image_orientation_top_left_is_camera_up_left():
     # camera looks down -z of its frame: +x right, +y up in the image
     model, data = _model('<geom type="sphere" size="0.03" pos="-0.2 0.15 0" rgba="1 0 0 1"/>'
