@@ -674,13 +674,20 @@ def _device_stats(norm_stats: Mapping | None) -> dict | None:
 
 def act_apply(params, constants, config: ACTConfig, state, images, env_state=None, action=None, action_is_pad=None,
               train: bool = False, rng: jax.Array | None = None, latent_noise=None):
-    """Run :class:`ACT` on normalised inputs; ``rng`` is required when ``train``."""
+    """Run :class:`ACT` on normalised inputs; ``rng`` is required when ``train``. bfloat16 params imply
+    bfloat16 compute (as ``config.compute_dtype="bfloat16"``); outputs are float32."""
+    if config.compute_dtype == "float32" and params["encoder_latent_input_proj"]["kernel"].dtype == jnp.bfloat16:
+        # Parameters cast to bfloat16 (jaxact.models.train's compute_dtype) mean bfloat16 compute.
+        config = dataclasses.replace(config, compute_dtype="bfloat16")
     rngs = {}
     if train:
         if rng is None:
             raise ValueError("act_apply(train=True) needs an rng (dropout and the VAE's reparameterisation)")
         dropout_rng, latent_rng = jax.random.split(rng)
-        rngs = {"dropout": dropout_rng, "latent": latent_rng}
+        # Dropout draws ~10^8 bits per default-size step: take them from XLA's RngBitGenerator ("rbg", fast on
+        # GPU) seeded by the caller's key, instead of threefry. Deterministic given ``rng``.
+        dropout_key = jax.random.wrap_key_data(jax.random.bits(dropout_rng, (4,), jnp.uint32), impl="rbg")
+        rngs = {"dropout": dropout_key, "latent": latent_rng}
     return ACT(config).apply({"params": params, CONSTANTS: constants}, state, images, env_state, action,
                              action_is_pad, train=train, latent_noise=latent_noise, rngs=rngs)
 

@@ -65,7 +65,8 @@ class FrozenBatchNorm(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         channels = x.shape[-1]
         init = {"weight": jnp.ones, "bias": jnp.zeros, "running_mean": jnp.zeros, "running_var": jnp.ones}
-        buffers = {name: self.variable(CONSTANTS, name, init[name], (channels,), jnp.float32).value for name in _BN_BUFFERS}
+        buffers = {name: self.variable(CONSTANTS, name, init[name], (channels,), jnp.float32).value.astype(jnp.float32)
+                   for name in _BN_BUFFERS}
         # Same op order as torch, in float32, then cast to the compute dtype.
         scale = buffers["weight"] * jax.lax.rsqrt(buffers["running_var"] + self.eps)
         shift = buffers["bias"] - buffers["running_mean"] * scale

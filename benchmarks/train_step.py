@@ -1,0 +1,280 @@
+"""ACT training-step and inference benchmark: jaxact (fp32 and bf16) and, with --lerobot, LeRobot's PyTorch ACT.
+
+    python benchmarks/train_step.py                  # default ACT, batch 8, two 480x640 cameras, on the GPU
+    python benchmarks/train_step.py --lerobot        # + LeRobot 0.6 ACTPolicy (torch, fp32; TF32 on and off)
+    python benchmarks/train_step.py --tiny           # CPU smoke check (tiny model, 48x64 images, few steps)
+
+Prints one JSON line. For each jaxact dtype: train steps/s (after warm-up, ``block_until_ready`` on the final
+state), peak device memory (``device.memory_stats()``), model FLOPs per step from the compiled step's
+``cost_analysis()``, MFU = FLOPs x steps/s / the card's peak (dense bf16 tensor-core peak for bf16; TF32 peak for
+fp32, which XLA and LeRobot's default TF32 use on Ampere/Hopper), and ``predict_chunk`` latency at batch 1
+(p50/p90, host numpy in -> host numpy out, as a robot loop calls it). The jaxact step is
+``jaxact.models.train.make_train_step`` (LeRobot's optimizer preset: clip 10 + AdamW 1e-5, wd 1e-4) over
+``--devices`` GPUs (data parallel; global batch = batch x devices). LeRobot's step is ``lerobot-train``'s
+update: forward (with its ``.item()`` loss reads), backward, ``clip_grad_norm_(10)``, AdamW step, zero_grad,
+on normalised inputs of the same shapes. Nothing is downloaded (random backbone weights: speed only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+# Dense peak FLOP/s by device kind (no sparsity): (bf16 tensor core, tf32 tensor core). H100 SXM / H200 share them.
+PEAK_FLOPS = {
+    "H100": (989.4e12, 494.7e12),
+    "H200": (989.4e12, 494.7e12),
+    "A100": (312e12, 156e12),
+}
+
+
+def peak_flops(device_kind: str, dtype: str) -> float | None:
+    for name, (bf16, tf32) in PEAK_FLOPS.items():
+        if name in device_kind:
+            if "PCIe" in device_kind and name == "H100":
+                bf16, tf32 = 756e12, 378e12
+            return bf16 if dtype == "bfloat16" else tf32
+    return None
+
+
+def make_batch(rng: np.random.Generator, config, batch_size: int, image_size: tuple[int, int]) -> dict:
+    """A raw-unit training batch: degrees-like state/actions, uint8 images, the last 20% of each chunk padded."""
+    s = config.chunk_size
+    batch = {
+        "observation.state": rng.normal(0, 30, (batch_size, config.state_dim)).astype(np.float32),
+        "action": rng.normal(0, 30, (batch_size, s, config.action_dim)).astype(np.float32),
+        "action_is_pad": np.broadcast_to(np.arange(s) >= int(0.8 * s), (batch_size, s)).copy(),
+    }
+    for key in config.image_keys:
+        batch[key] = rng.integers(0, 256, (batch_size, *image_size, 3), dtype=np.uint8)
+    return batch
+
+
+def cost_flops(compiled) -> float | None:
+    analysis = compiled.cost_analysis()
+    if isinstance(analysis, (list, tuple)):
+        analysis = analysis[0] if analysis else None
+    if not analysis:
+        return None
+    flops = analysis.get("flops")
+    return float(flops) if flops is not None and flops > 0 else None
+
+
+def peak_memory_bytes(device) -> int | None:
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if not stats:
+        return None
+    return int(stats.get("peak_bytes_in_use", stats.get("bytes_in_use", 0))) or None
+
+
+def bench_jaxact(args, config, dtype: str, norm_stats: dict) -> dict:
+    import jax
+
+    from jaxact.models import act
+    from jax.sharding import Mesh
+
+    from jaxact.models.train import (DATA_AXIS, TrainConfig, act_loss_fn, create_train_state, make_optimizer,
+                                     make_train_step)
+
+    devices = jax.local_devices()[: args.devices]
+    if len(devices) < args.devices:
+        raise SystemExit(f"--devices {args.devices}: only {len(jax.local_devices())} local device(s)")
+    mesh = Mesh(np.asarray(devices), (DATA_AXIS,))
+    cfg = dataclasses.replace(config, compute_dtype=dtype)
+    params, constants = act.init_act(jax.random.key(0), cfg)
+    variables = {"params": params, "constants": constants}
+    train_config = TrainConfig.act_study(compute_dtype=dtype, batch_size=args.batch * args.devices)
+    optimizer = make_optimizer(train_config)
+    step = make_train_step(act_loss_fn(cfg, norm_stats), optimizer, mesh=mesh, compute_dtype=dtype)
+    state = step.place_state(create_train_state(variables, optimizer, seed=0))
+    rng = np.random.default_rng(0)
+    batch = step.place_batch(make_batch(rng, cfg, args.batch * args.devices, args.image_size))
+
+    compile_start = time.perf_counter()
+    compiled = step.jitted.lower(state, batch).compile()
+    compile_s = time.perf_counter() - compile_start
+    flops = cost_flops(compiled)
+    for _ in range(args.warmup):
+        state, metrics = compiled(state, batch)
+    jax.block_until_ready((state, metrics))
+    start = time.perf_counter()
+    for _ in range(args.steps):
+        state, metrics = compiled(state, batch)
+    jax.block_until_ready((state, metrics))
+    elapsed = time.perf_counter() - start
+    steps_per_s = args.steps / elapsed
+    result = {
+        "train_steps_per_s": steps_per_s,
+        "train_step_ms": 1e3 * elapsed / args.steps,
+        "compile_s": compile_s,
+        "loss": float(metrics["loss"]),
+        "flops_per_step": flops,
+        "peak_memory_bytes": peak_memory_bytes(devices[0]),
+    }
+    peak = peak_flops(devices[0].device_kind, dtype)
+    if flops and peak:
+        result["mfu"] = flops * steps_per_s / (peak * len(devices))
+        result["mfu_peak_flops_per_device"] = peak
+    if not args.no_predict:
+        result.update(bench_predict(args, cfg, params, constants, norm_stats))
+    return result
+
+
+def bench_predict(args, cfg, params, constants, norm_stats) -> dict:
+    from jaxact.models import act
+
+    policy = act.make_act_policy(cfg, params, constants, norm_stats)
+    rng = np.random.default_rng(1)
+    obs = {k: v for k, v in make_batch(rng, cfg, 1, args.image_size).items() if k.startswith("observation.")}
+    for _ in range(5):
+        policy.predict_chunk(obs)
+    latencies = []
+    for _ in range(args.predict_calls):
+        start = time.perf_counter()
+        policy.predict_chunk(obs)  # numpy out: includes the device -> host copy
+        latencies.append(time.perf_counter() - start)
+    latencies_ms = 1e3 * np.asarray(latencies)
+    return {"predict_chunk_b1_ms_p50": float(np.percentile(latencies_ms, 50)),
+            "predict_chunk_b1_ms_p90": float(np.percentile(latencies_ms, 90))}
+
+
+def bench_lerobot(args, config, tf32: bool) -> dict:
+    try:
+        import torch
+        from lerobot.configs.types import FeatureType, PolicyFeature
+        from lerobot.policies.act.configuration_act import ACTConfig as LeRobotACTConfig
+        from lerobot.policies.act.modeling_act import ACTPolicy
+    except ImportError as err:
+        raise SystemExit(f"--lerobot needs torch and lerobot importable in this Python ({err})") from None
+    if not torch.cuda.is_available() and not args.tiny:
+        raise SystemExit("--lerobot: torch sees no CUDA device; compare on the same GPU")
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    torch.backends.cuda.matmul.allow_tf32 = tf32
+    torch.backends.cudnn.allow_tf32 = tf32
+    torch.backends.cudnn.benchmark = True  # as lerobot-train sets it
+    h, w = args.image_size
+    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(config.state_dim,))}
+    for key in config.image_keys:
+        inputs[key] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, h, w))
+    fields = {f.name for f in dataclasses.fields(LeRobotACTConfig)}
+    hyper = {k: v for k, v in config.to_lerobot_json().items()
+             if k in fields and k not in ("type", "input_features", "output_features", "normalization_mapping",
+                                          "device", "push_to_hub")}
+    hyper["pretrained_backbone_weights"] = None  # nothing is downloaded; speed does not depend on the values
+    lr_config = LeRobotACTConfig(input_features=inputs,
+                                 output_features={"action": PolicyFeature(type=FeatureType.ACTION,
+                                                                          shape=(config.action_dim,))},
+                                 device=device, push_to_hub=False, **hyper)
+    policy = ACTPolicy(lr_config).to(device)
+    policy.train()
+    optimizer_config = lr_config.get_optimizer_preset()
+    optimizer = optimizer_config.build(policy.get_optim_params())
+    generator = torch.Generator().manual_seed(0)
+    b, s = args.batch, config.chunk_size
+    batch = {"observation.state": torch.randn(b, config.state_dim, generator=generator),
+             "action": torch.randn(b, s, config.action_dim, generator=generator),
+             "action_is_pad": (torch.arange(s) >= int(0.8 * s)).expand(b, s).clone()}
+    for key in config.image_keys:
+        batch[key] = torch.randn(b, 3, h, w, generator=generator)
+    batch = {k: v.to(device) for k, v in batch.items()}
+
+    def update():
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), optimizer_config.grad_clip_norm)
+        optimizer.step()
+        optimizer.zero_grad()
+
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    for _ in range(args.warmup):
+        update()
+    sync()
+    if device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    start = time.perf_counter()
+    for _ in range(args.steps):
+        update()
+    sync()
+    elapsed = time.perf_counter() - start
+    result = {"train_steps_per_s": args.steps / elapsed, "train_step_ms": 1e3 * elapsed / args.steps,
+              "tf32": tf32, "torch": torch.__version__}
+    if device == "cuda":
+        result["peak_memory_bytes"] = int(torch.cuda.max_memory_allocated())
+    try:
+        import lerobot
+
+        result["lerobot"] = lerobot.__version__
+    except AttributeError:
+        pass
+    del policy, optimizer
+    if device == "cuda":
+        torch.cuda.empty_cache()
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tiny", action="store_true", help="CPU smoke check: tiny model, 48x64, 2 steps")
+    parser.add_argument("--batch", type=int, default=8, help="batch per device (LeRobot's default 8)")
+    parser.add_argument("--image-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
+    parser.add_argument("--steps", type=int, default=50, help="timed steps")
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--dtypes", nargs="+", default=("float32", "bfloat16"), choices=("float32", "bfloat16"))
+    parser.add_argument("--devices", type=int, default=1, help="data-parallel devices (global batch = batch x N)")
+    parser.add_argument("--predict-calls", type=int, default=100)
+    parser.add_argument("--no-predict", action="store_true")
+    parser.add_argument("--lerobot", action="store_true", help="also time LeRobot's ACTPolicy (torch) here")
+    args = parser.parse_args(argv)
+    args.image_size = tuple(args.image_size)
+
+    import jax
+
+    from jaxact.models import act
+
+    if args.tiny:
+        config = act.ACTConfig(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2,
+                               n_vae_encoder_layers=2, chunk_size=10, n_action_steps=10,
+                               image_shapes=((48, 64), (48, 64)))
+        if args.image_size == (480, 640):
+            args.image_size = (48, 64)
+        args.batch, args.steps, args.warmup, args.predict_calls = 2, 2, 1, 3
+    else:
+        config = act.ACTConfig(image_shapes=(args.image_size, args.image_size))
+    norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
+                                     "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
+    device = jax.local_devices()[0]
+    out = {
+        "benchmark": "act_train_step",
+        "tiny_smoke_check": bool(args.tiny),
+        "device": device.device_kind,
+        "platform": device.platform,
+        "devices": args.devices,
+        "jax": jax.__version__,
+        "config": {"dim_model": config.dim_model, "chunk_size": config.chunk_size, "cameras": len(config.image_keys),
+                   "image_size": list(args.image_size), "batch_per_device": args.batch,
+                   "params": act.count_params(config)},
+        "timed_steps": args.steps,
+        "jaxact": {},
+    }
+    for dtype in args.dtypes:
+        out["jaxact"][dtype] = bench_jaxact(args, config, dtype, norm_stats)
+    if args.lerobot:
+        out["lerobot"] = {"tf32_on": bench_lerobot(args, config, tf32=True),
+                          "tf32_off": bench_lerobot(args, config, tf32=False)}
+        base = out["lerobot"]["tf32_on"]["train_steps_per_s"]
+        out["speedup_vs_lerobot_tf32_on"] = {d: r["train_steps_per_s"] / base for d, r in out["jaxact"].items()}
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
