@@ -65,6 +65,11 @@ __all__ = [
     "FitResult",
     "plot_metrics",
     "read_metrics",
+    "dataset_loaders",
+    "act_loss_fn",
+    "add_train_arguments",
+    "train_config_from_args",
+    "split_from_args",
 ]
 
 METRICS_FILE = "metrics.jsonl"
@@ -535,14 +540,15 @@ def plot_metrics(metrics_path: str | os.PathLike, png_path: str | os.PathLike) -
         loss_axis.plot([r["step"] for r in val], [r["val_loss"] for r in val], "o-", label="val loss")
     loss_axis.set_xlabel("step")
     loss_axis.set_yscale("log" if train and min(r["loss"] for r in train) > 0 else "linear")
-    loss_axis.legend()
     if train and "mae" in train[0]:
         mae_axis.plot([r["step"] for r in train], [r["mae"] for r in train], label="train MAE")
     if val and "val_mae" in val[0]:
         mae_axis.plot([r["step"] for r in val], [r["val_mae"] for r in val], "o-", label="val MAE")
     mae_axis.set_xlabel("step")
     mae_axis.set_ylabel("MAE (raw units)")
-    mae_axis.legend()
+    for axis in (loss_axis, mae_axis):
+        if axis.get_legend_handles_labels()[0]:
+            axis.legend()
     figure.tight_layout()
     png_path = Path(png_path)
     figure.savefig(png_path, dpi=100)
@@ -716,3 +722,107 @@ def fit(
         plot_metrics(sink.path, run_dir / PLOT_FILE)
     return FitResult(state=state, step=step, stopped_early=stopped_early, best_step=early["best_step"],
                      best_val_mae=early["best_val_mae"], run_dir=run_dir, checkpointer=checkpointer)
+
+
+# ------------------------------------------------------------------------------------------- dataset helpers
+def dataset_loaders(
+    root: str | os.PathLike,
+    *,
+    batch_size: int,
+    action_horizon: int,
+    image_size: tuple[int, int] | None,
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1),
+    seed: int = 0,
+    cache_dir: str | None = None,
+    cache_budget_mb: float = 8192.0,
+):
+    """(dataset, {"train","val","test"} episode arrays, train Loader, val Loader or None) for a LeRobotDataset.
+
+    The train loader repeats forever (step-based training, ``drop_last``, shuffled, seeded); the val loader
+    makes one ordered pass over the validation episodes per iteration. Norm stats: ``train_loader.norm_stats``
+    (training episodes only). Close both loaders when done.
+    """
+    import jaxact.data as jd
+
+    ds = jd.open_dataset(root)
+    episodes = jd.split_episodes(ds.episode_indices, split, seed=seed)
+    common = dict(action_horizon=action_horizon, image_size=image_size, cache_dir=cache_dir,
+                  cache_budget_mb=cache_budget_mb)
+    train = jd.Loader(ds, jd.LoaderConfig(batch_size=batch_size, seed=seed, shuffle=True, drop_last=True,
+                                          repeat=True, **common), episodes=episodes["train"])
+    val = None
+    if episodes["val"].size:
+        val = jd.Loader(ds, jd.LoaderConfig(batch_size=batch_size, seed=seed, shuffle=False, drop_last=False,
+                                            repeat=False, **common), episodes=episodes["val"])
+    return ds, episodes, train, val
+
+
+def act_loss_fn(config, norm_stats) -> Callable:
+    """``loss_fn(variables, batch, rng, train)`` for ACT (``jaxact.models.act.act_loss``); in eval mode it adds
+    ``mae``, the raw-unit mean absolute error of the predicted chunk over valid steps (for early stopping).
+
+    ``norm_stats``: what ACT normalises with (``act_norm_stats(loader.norm_stats, config)``).
+    """
+    from jaxact.models.act import act_chunk, act_loss
+    from jaxact.models.resnet import CONSTANTS
+
+    def loss_fn(variables, batch, rng, train):
+        constants = variables.get(CONSTANTS, {})
+        loss, metrics = act_loss(variables["params"], batch, rng, config, train, constants=constants,
+                                 norm_stats=norm_stats)
+        if not train:
+            chunk = act_chunk(variables["params"], config, norm_stats, batch, constants=constants)
+            actions = jnp.asarray(batch[ACTION], jnp.float32)
+            is_pad = batch.get(ACTION_IS_PAD)
+            valid = (jnp.ones(actions.shape[:2], bool) if is_pad is None else ~jnp.asarray(is_pad, bool))[..., None]
+            count = jnp.maximum(1.0, valid.sum() * actions.shape[-1])
+            metrics = dict(metrics, mae=jnp.sum(jnp.abs(chunk - actions) * valid) / count)
+        return loss, metrics
+
+    return loss_fn
+
+
+# ------------------------------------------------------------------------------------------------------ CLI
+def add_train_arguments(parser, preset: TrainConfig) -> None:
+    """The command-line flags shared by ``examples/train_*.py``; defaults are ``preset``'s."""
+    parser.add_argument("dataset", help="a LeRobotDataset folder (v3.0 or v2.1)")
+    parser.add_argument("--run-dir", required=True, help="checkpoints, metrics.jsonl, loss.png, policy/")
+    parser.add_argument("--steps", type=int, default=preset.steps)
+    parser.add_argument("--batch-size", type=int, default=preset.batch_size)
+    parser.add_argument("--lr", type=float, default=preset.lr)
+    parser.add_argument("--backbone-lr", type=float, default=None, help="default: --lr")
+    parser.add_argument("--eval-every", type=int, default=preset.eval_every)
+    parser.add_argument("--save-every", type=int, default=preset.save_every)
+    parser.add_argument("--log-every", type=int, default=preset.log_every)
+    parser.add_argument("--keep", type=int, default=preset.keep_checkpoints, help="latest checkpoints kept")
+    parser.add_argument("--patience", type=int, default=preset.early_stopping_patience,
+                        help="evaluations without a val MAE improvement before stopping")
+    parser.add_argument("--split", type=float, nargs=3, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
+                        help="episode split: fractions summing to 1, or whole-number episode counts")
+    parser.add_argument("--seed", type=int, default=preset.seed)
+    parser.add_argument("--bf16", action="store_true", help="bfloat16 compute, float32 master params")
+    parser.add_argument("--single-device", action="store_true", help="do not shard batches over local devices")
+    parser.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (must be installed)")
+    parser.add_argument("--tensorboard", action="store_true", help="also log to TensorBoard (tensorboardX)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--cache-dir", default=None, help="memory-map the decoded frames here instead of RAM")
+
+
+def train_config_from_args(preset: TrainConfig, args) -> TrainConfig:
+    """``preset`` with the flags of ``add_train_arguments`` applied."""
+    return preset.replace(
+        steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+        backbone_lr=args.lr if args.backbone_lr is None else args.backbone_lr,
+        eval_every=args.eval_every, save_every=args.save_every, log_every=args.log_every,
+        keep_checkpoints=args.keep, early_stopping_patience=args.patience, seed=args.seed,
+        compute_dtype="bfloat16" if args.bf16 else "float32", data_parallel=not args.single_device,
+        report_to=tuple(name for name, on in (("wandb", args.wandb), ("tensorboard", args.tensorboard)) if on),
+    )
+
+
+def split_from_args(values) -> tuple:
+    """--split 0.8 0.1 0.1 (fractions) or --split 40 5 5 (counts)."""
+    if all(float(v).is_integer() for v in values) and sum(values) > 1.5:
+        return tuple(int(v) for v in values)
+    return tuple(float(v) for v in values)

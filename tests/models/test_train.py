@@ -1,6 +1,7 @@
 """The training step and loop: one compile, learning, bf16, data parallel, optimizer numerics, early stopping, logs."""
 
 import json
+from pathlib import Path
 import sys
 
 import jax
@@ -260,3 +261,48 @@ def test_one_act_preset_step_matches_lerobot_golden():
     for name in names:
         np.testing.assert_allclose(after[name], golden[f"step.param_after.{name}"], rtol=1e-6, atol=1e-9,
                                    err_msg=name)
+
+
+def run_example(name, argv):
+    """Run examples/<name>.py's main(argv) in this process (as `python examples/<name>.py ...` would)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[2] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"example_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main(argv)
+
+
+DATASET = str(Path(__file__).parents[1] / "fixtures" / "datasets" / "lerobot06_v30_av1")  # 3 episodes, 38 frames
+
+
+def test_train_bc_example_end_to_end_and_resume(tmp_path):
+    from jaxact.models.policy import Policy
+
+    argv = [DATASET, "--run-dir", str(tmp_path), "--tiny", "--batch-size", "4", "--image-size", "32", "32",
+            "--split", "1", "1", "1", "--eval-every", "2", "--save-every", "2", "--log-every", "1", "--no-progress"]
+    summary = run_example("train_bc", argv + ["--steps", "2"])
+    assert summary["steps"] == 2 and summary["best_step"] == 2
+    resumed = run_example("train_bc", argv + ["--steps", "4", "--resume"])  # continues the same run to step 4
+    assert resumed["steps"] == 4
+    assert [r["step"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "train"] == [1, 2, 3, 4]
+    policy = Policy.load(resumed["policy"])
+    batch = SPEC.fake_batch(np.random.default_rng(0), 2)
+    policy.reset()
+    assert policy.select_action(batch).shape == (2, 6)
+    assert policy.execution.ema_alpha == 0.5
+
+
+def test_train_act_example_end_to_end(tmp_path):
+    from jaxact.models.policy import Policy
+
+    summary = run_example("train_act", [DATASET, "--run-dir", str(tmp_path), "--tiny", "--steps", "2",
+                                        "--batch-size", "2", "--image-size", "32", "32", "--split", "3", "0", "0",
+                                        "--log-every", "1", "--no-progress"])
+    assert summary["steps"] == 2 and summary["best_step"] is None  # no validation split: the final state
+    records = read_metrics(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in records] == [1, 2] and {"l1_loss", "kld_loss"} <= set(records[0])
+    policy = Policy.load(summary["policy"])
+    assert (policy.spec.chunk_size, policy.execution.n_action_steps, policy.model_type) == (10, 10, "act")

@@ -1,0 +1,102 @@
+"""Train ACT on a LeRobotDataset folder with LeRobot 0.6.1's preset.
+
+Defaults: LeRobot's ACTConfig (ResNet-18 shared across cameras, D=512, 4 encoder layers, 1 decoder layer, CVAE,
+chunk 100 executed as a 100-action queue) and training preset (AdamW lr 1e-5, backbone lr 1e-5, weight decay
+1e-4, gradient clip 10, batch 8, 100k steps), images at native resolution with ImageNet normalisation. The best
+checkpoint by validation MAE (raw units; the final one without a validation split) is exported as a Policy to
+``<run-dir>/policy``.
+
+    python examples/train_act.py DATASET --run-dir runs/act --backbone-weights resnet18-f37072fd.pth
+    python examples/train_act.py DATASET --run-dir runs/act --resume
+    python examples/train_act.py DATASET --run-dir /tmp/smoke --steps 3 --tiny     # a CPU smoke run
+
+The ImageNet weights are not downloaded: pass torchvision's file with --backbone-weights (LeRobot starts from
+them; without it the backbone starts from torchvision's random init).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+
+from jaxact.features import ACTION, OBS_STATE
+from jaxact.models.act import ACTConfig, act_norm_stats, init_act, make_act_policy
+from jaxact.models.resnet import CONSTANTS
+from jaxact.models.train import (
+    TrainConfig,
+    act_loss_fn,
+    add_train_arguments,
+    dataset_loaders,
+    fit,
+    split_from_args,
+    train_config_from_args,
+)
+
+TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_train_arguments(parser, TrainConfig.act_study())
+    parser.add_argument("--chunk-size", type=int, default=None, help="default 100 (10 with --tiny)")
+    parser.add_argument("--n-action-steps", type=int, default=None, help="default: the chunk size")
+    parser.add_argument("--temporal-ensemble-coeff", type=float, default=None,
+                        help="ACT's temporal ensembling at inference (sets n_action_steps=1); the paper used 0.01")
+    parser.add_argument("--no-vae", action="store_true", help="use_vae=False")
+    parser.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                        help="resize frames (default: native resolution, as LeRobot)")
+    parser.add_argument("--backbone-weights", default=None, help="torchvision ResNet-18 .pth or .safetensors")
+    parser.add_argument("--tiny", action="store_true", help="a small transformer (CPU smoke tests)")
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    train_config = train_config_from_args(TrainConfig.act_study(), args)
+    chunk_size = args.chunk_size or (10 if args.tiny else 100)
+    if args.temporal_ensemble_coeff is not None:
+        n_action_steps = 1
+    else:
+        n_action_steps = args.n_action_steps or chunk_size
+    image_size = tuple(args.image_size) if args.image_size else None
+    ds, episodes, train_loader, val_loader = dataset_loaders(
+        args.dataset, batch_size=train_config.batch_size, action_horizon=chunk_size, image_size=image_size,
+        split=split_from_args(args.split), seed=args.seed, cache_dir=args.cache_dir)
+    try:
+        shapes = tuple(image_size or tuple(ds.features[key]["shape"][:2]) for key in ds.camera_keys)
+        config = ACTConfig(
+            state_dim=int(ds.features[OBS_STATE]["shape"][0]), action_dim=int(ds.features[ACTION]["shape"][0]),
+            image_keys=ds.camera_keys, image_shapes=shapes, chunk_size=chunk_size, n_action_steps=n_action_steps,
+            temporal_ensemble_coeff=args.temporal_ensemble_coeff, use_vae=not args.no_vae,
+            optimizer_lr=train_config.lr, optimizer_lr_backbone=train_config.backbone_lr,
+            optimizer_weight_decay=train_config.weight_decay, compute_dtype=train_config.compute_dtype,
+            pretrained_backbone_weights="ResNet18_Weights.IMAGENET1K_V1" if args.backbone_weights else None,
+            **(TINY if args.tiny else {}),
+        )
+        norm_stats = act_norm_stats(train_loader.norm_stats, config)
+        params, constants = init_act(jax.random.key(train_config.seed), config, backbone_weights=args.backbone_weights)
+        print(f"dataset {ds.root}: {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.fps} fps; "
+              f"train {episodes['train'].tolist()}, val {episodes['val'].tolist()}, test {episodes['test'].tolist()}")
+        result = fit(train_config, act_loss_fn(config, norm_stats), {"params": params, CONSTANTS: constants},
+                     train_loader, val_data=val_loader, run_dir=args.run_dir, norm_stats=norm_stats,
+                     model_type="act", model_config=config, resume=args.resume, progress=not args.no_progress)
+    finally:
+        train_loader.close()
+        if val_loader is not None:
+            val_loader.close()
+    best = result.best_variables()
+    policy_dir = Path(args.run_dir) / "policy"
+    if policy_dir.exists():
+        policy_dir = Path(args.run_dir) / f"policy_step{result.step}"
+    make_act_policy(config, best["params"], best.get(CONSTANTS, {}), norm_stats).save(policy_dir)
+    summary = {"steps": result.step, "stopped_early": result.stopped_early, "best_step": result.best_step,
+               "best_val_mae": result.best_val_mae, "policy": str(policy_dir), "run_dir": str(result.run_dir)}
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,88 @@
+"""Train the study's BC baseline on a LeRobotDataset folder.
+
+Defaults are the study's: two ResNet-18 encoders (one per camera), 224x224 inputs, [f_top; f_wrist; state] ->
+512 -> 256 -> 6, dropout 0.1, MSE, Adam lr 1e-5, batch 32, gradient clip 10, early stopping on validation MAE,
+EMA alpha 0.5 at inference. The best checkpoint (by val MAE) is exported as a Policy to ``<run-dir>/policy``.
+
+    python examples/train_bc.py DATASET --run-dir runs/bc [--backbone-weights resnet18-f37072fd.pth]
+    python examples/train_bc.py DATASET --run-dir runs/bc --chunk-size 20        # the chunked variant
+    python examples/train_bc.py DATASET --run-dir runs/bc --resume              # after an interruption
+    python examples/train_bc.py DATASET --run-dir /tmp/smoke --steps 3 --tiny    # a CPU smoke run
+
+The ImageNet weights are not downloaded: pass torchvision's file with --backbone-weights (without it the
+encoders start from torchvision's random init).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+
+from jaxact.models.bc import BCConfig, bc_init, bc_loss_fn, make_bc_policy
+from jaxact.models.train import (
+    TrainConfig,
+    add_train_arguments,
+    dataset_loaders,
+    fit,
+    split_from_args,
+    train_config_from_args,
+)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_train_arguments(parser, TrainConfig.bc_study())
+    parser.add_argument("--image-size", type=int, nargs=2, default=(224, 224), metavar=("H", "W"))
+    parser.add_argument("--chunk-size", type=int, default=1, help="K future actions (1: the study's BC)")
+    parser.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (default K)")
+    parser.add_argument("--ema-alpha", type=float, default=None,
+                        help="EMA smoothing at inference (default 0.5 for K=1, off for the chunked variant)")
+    parser.add_argument("--backbone-weights", default=None, help="torchvision ResNet-18 .pth or .safetensors")
+    parser.add_argument("--tiny", action="store_true", help="tiny encoders and head (CPU smoke tests)")
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    train_config = train_config_from_args(TrainConfig.bc_study(), args)
+    overrides = dict(image_size=tuple(args.image_size), pretrained_backbone=args.backbone_weights)
+    if args.tiny:
+        overrides.update(backbone="tiny", hidden_dims=(32, 16))
+    if args.chunk_size > 1:
+        overrides.update(chunk_size=args.chunk_size, n_action_steps=args.n_action_steps or args.chunk_size,
+                         ema_alpha=args.ema_alpha)
+    elif args.ema_alpha is not None:
+        overrides.update(ema_alpha=args.ema_alpha)
+
+    ds, episodes, train_loader, val_loader = dataset_loaders(
+        args.dataset, batch_size=train_config.batch_size, action_horizon=args.chunk_size,
+        image_size=tuple(args.image_size), split=split_from_args(args.split), seed=args.seed, cache_dir=args.cache_dir)
+    try:
+        state_dim = int(ds.features["observation.state"]["shape"][0])
+        action_dim = int(ds.features["action"]["shape"][0])
+        config = BCConfig(image_keys=ds.camera_keys, state_dim=state_dim, action_dim=action_dim, **overrides)
+        norm_stats = train_loader.norm_stats
+        print(f"dataset {ds.root}: {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.fps} fps; "
+              f"train {episodes['train'].tolist()}, val {episodes['val'].tolist()}, test {episodes['test'].tolist()}")
+        result = fit(train_config, bc_loss_fn(config, norm_stats), bc_init(jax.random.key(train_config.seed), config),
+                     train_loader, val_data=val_loader, run_dir=args.run_dir, norm_stats=norm_stats, model_type="bc",
+                     model_config=config, resume=args.resume, progress=not args.no_progress)
+    finally:
+        train_loader.close()
+        if val_loader is not None:
+            val_loader.close()
+    policy_dir = Path(args.run_dir) / "policy"
+    if policy_dir.exists():
+        policy_dir = Path(args.run_dir) / f"policy_step{result.step}"
+    make_bc_policy(config, result.best_variables(), norm_stats).save(policy_dir)
+    summary = {"steps": result.step, "stopped_early": result.stopped_early, "best_step": result.best_step,
+               "best_val_mae": result.best_val_mae, "policy": str(policy_dir), "run_dir": str(result.run_dir)}
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
