@@ -11,12 +11,22 @@ Conventions are MuJoCo's: a camera looks along -z of its frame with +y up (``cam
 camera axes in world coordinates), ``fovy_deg`` is the vertical field of view (``mj_model.cam_fovy``),
 pixels are square, and pixel (0, 0) is the top-left corner as in ``mujoco.Renderer`` output.
 
-What "identical pixels on CPU and GPU" means here: the image is a deterministic function of float32 inputs
-and the final colour is quantised with ``floor(255 * clip(c, 0, 1) + 0.5)``. XLA backends may contract
-multiply-adds differently (FMA) and so differ in the last float bit; a pixel then changes only where a value
-sits within ~1e-6 of a quantisation step (one level of one channel), of a silhouette edge, a checker edge
-or a depth tie between two geoms. ``tests/sim/test_render.py`` checks a committed golden image made on CPU
-exactly (same backend) and, on other backends, bounds those rare differences.
+What "identical pixels on CPU and GPU" means here. Bit-identical images across XLA backends are NOT
+guaranteed: the image is a deterministic function of its float32 inputs on one backend and machine (same
+compiled program, same pixels, every run), and the colour is quantised with ``floor(255 * clip(c, 0, 1) +
+0.5)``, but backends (and even jit vs. eager on one CPU) fuse and contract multiply-adds (FMA) differently
+and round ``sqrt``/``pow``/division in the last bit. A pixel then changes only where a value sits within
+~1e-6 of a quantisation step (one level of one channel), of a silhouette or texture edge, or of a depth tie
+between two geoms. Measured: eager vs. jitted on the same CPU, 1 pixel of 3,072 differs, by one level.
+``tests/sim/test_render.py::test_golden_image_made_on_cpu`` compares a committed jitted-CPU golden image and
+bounds the difference (at most 0.5 % of pixels changed, at most 0.2 % of channels by more than one level);
+it prints the measured numbers on whatever backend runs it.
+
+Cost (XLA's count for the 35-geom SO-101 scene): about 90 elementwise ops per pixel per geom for the primary
+ray plus shading (3,150 per pixel; boxes ~50 each, spheres ~15), and another ~2,100 per pixel for one
+directional light's shadow ray. Per-geom terms are hoisted out of the (rays x geoms) fusions, which XLA
+reduces over the geom axis without materialising a (rays x geoms) array; images are traced in passes of
+``pixels_per_pass`` rays to bound memory under a large ``vmap``.
 """
 
 from __future__ import annotations

@@ -106,6 +106,23 @@ def test_ray_distances_and_normals_match_mj_ray(geom_type):
     assert np.all(geom_id[~np.isfinite(distance)] == -1)
 
 
+def test_axis_aligned_rays_with_exactly_zero_components():
+    # straight-down rays onto upright geoms: the slab/cylinder code sees ray components that are exactly 0
+    model, data = _model('<geom type="box" size="0.05 0.04 0.03" pos="0 0 0.03"/>'
+                         '<geom type="cylinder" size="0.04 0.05" pos="0.3 0 0.05"/>'
+                         '<geom type="capsule" size="0.03 0.05" pos="0.6 0 0.08"/>'
+                         '<geom type="plane" size="0 0 1"/>')
+    xs = np.array([0.0, 0.049, 0.051, 0.3, 0.339, 0.341, 0.6, 0.629, 0.631])
+    origins = np.stack([xs, np.zeros_like(xs), np.ones_like(xs)], axis=1)
+    directions = np.tile([0.0, 0.0, -1.0], (len(xs), 1))
+    hits = render.cast_rays(RenderScene.from_model(model), data.geom_xpos, data.geom_xmat, origins, directions)
+    capsule_top = lambda x: 0.13 + np.sqrt(0.03 ** 2 - (x - 0.6) ** 2)  # noqa: E731
+    expected = [1 - 0.06, 1 - 0.06, 1.0, 1 - 0.1, 1 - 0.1, 1.0, 1 - capsule_top(0.6), 1 - capsule_top(0.629), 1.0]
+    np.testing.assert_allclose(np.asarray(hits.distance), expected, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(hits.geom_id), [0, 0, 3, 1, 1, 3, 2, 2, 3])
+    np.testing.assert_allclose(np.asarray(hits.normal)[[0, 3, 6, 2]], np.tile([0.0, 0.0, 1.0], (4, 1)), atol=1e-6)
+
+
 # ------------------------------------------------------------------------------------- camera conventions
 
 
