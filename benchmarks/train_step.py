@@ -3,6 +3,7 @@
     python benchmarks/train_step.py                  # default ACT, batch 8, two 480x640 cameras, on the GPU
     python benchmarks/train_step.py --lerobot        # + LeRobot 0.6 ACTPolicy (torch, fp32; TF32 on and off)
     python benchmarks/train_step.py --tiny           # CPU smoke check (tiny model, 48x64 images, few steps)
+    python benchmarks/train_step.py --lerobot-only   # LeRobot alone, in an environment without jax
 
 Prints one JSON line. For each jaxact dtype: train steps/s (after warm-up, ``block_until_ready`` on the final
 state), peak device memory (``device.memory_stats()``), model FLOPs per step from the compiled step's
@@ -147,7 +148,15 @@ def bench_predict(args, cfg, params, constants, norm_stats) -> dict:
             "predict_chunk_b1_ms_p90": float(np.percentile(latencies_ms, 90))}
 
 
-def bench_lerobot(args, config, tf32: bool) -> dict:
+# The --tiny model, as ACTConfig overrides shared by the jaxact and the LeRobot side (both default otherwise).
+TINY_OVERRIDES = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
+                      chunk_size=10, n_action_steps=10)
+CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
+STATE_DIM = ACTION_DIM = 6
+
+
+def bench_lerobot(args, tf32: bool) -> dict:
+    """LeRobot's ACTPolicy with LeRobot's own ACTConfig defaults (+ TINY_OVERRIDES with --tiny); no jax needed."""
     try:
         import torch
         from lerobot.configs.types import FeatureType, PolicyFeature
@@ -156,34 +165,31 @@ def bench_lerobot(args, config, tf32: bool) -> dict:
     except ImportError as err:
         raise SystemExit(f"--lerobot needs torch and lerobot importable in this Python ({err})") from None
     if not torch.cuda.is_available() and not args.tiny:
-        raise SystemExit("--lerobot: torch sees no CUDA device; compare on the same GPU")
+        raise SystemExit("--lerobot: torch sees no CUDA device; compare on the same GPU (or use --tiny on CPU)")
     device = "cuda" if torch.cuda.is_available() else "cpu"
     torch.backends.cuda.matmul.allow_tf32 = tf32
     torch.backends.cudnn.allow_tf32 = tf32
     torch.backends.cudnn.benchmark = True  # as lerobot-train sets it
     h, w = args.image_size
-    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(config.state_dim,))}
-    for key in config.image_keys:
+    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))}
+    for key in CAMERA_KEYS:
         inputs[key] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, h, w))
-    fields = {f.name for f in dataclasses.fields(LeRobotACTConfig)}
-    hyper = {k: v for k, v in config.to_lerobot_json().items()
-             if k in fields and k not in ("type", "input_features", "output_features", "normalization_mapping",
-                                          "device", "push_to_hub")}
-    hyper["pretrained_backbone_weights"] = None  # nothing is downloaded; speed does not depend on the values
+    # Random backbone weights (nothing is downloaded; speed does not depend on the values).
+    overrides = dict(TINY_OVERRIDES if args.tiny else {}, pretrained_backbone_weights=None)
     lr_config = LeRobotACTConfig(input_features=inputs,
                                  output_features={"action": PolicyFeature(type=FeatureType.ACTION,
-                                                                          shape=(config.action_dim,))},
-                                 device=device, push_to_hub=False, **hyper)
+                                                                          shape=(ACTION_DIM,))},
+                                 device=device, push_to_hub=False, **overrides)
     policy = ACTPolicy(lr_config).to(device)
     policy.train()
     optimizer_config = lr_config.get_optimizer_preset()
     optimizer = optimizer_config.build(policy.get_optim_params())
     generator = torch.Generator().manual_seed(0)
-    b, s = args.batch, config.chunk_size
-    batch = {"observation.state": torch.randn(b, config.state_dim, generator=generator),
-             "action": torch.randn(b, s, config.action_dim, generator=generator),
+    b, s = args.batch, lr_config.chunk_size
+    batch = {"observation.state": torch.randn(b, STATE_DIM, generator=generator),
+             "action": torch.randn(b, s, ACTION_DIM, generator=generator),
              "action_is_pad": (torch.arange(s) >= int(0.8 * s)).expand(b, s).clone()}
-    for key in config.image_keys:
+    for key in CAMERA_KEYS:
         batch[key] = torch.randn(b, 3, h, w, generator=generator)
     batch = {k: v.to(device) for k, v in batch.items()}
 
@@ -206,7 +212,8 @@ def bench_lerobot(args, config, tf32: bool) -> dict:
     sync()
     elapsed = time.perf_counter() - start
     result = {"train_steps_per_s": args.steps / elapsed, "train_step_ms": 1e3 * elapsed / args.steps,
-              "tf32": tf32, "torch": torch.__version__}
+              "tf32": tf32, "torch": torch.__version__, "device": torch.cuda.get_device_name() if device == "cuda"
+              else "cpu", "params": sum(p.numel() for p in policy.parameters())}
     if device == "cuda":
         result["peak_memory_bytes"] = int(torch.cuda.max_memory_allocated())
     try:
@@ -233,22 +240,27 @@ def main(argv=None) -> int:
     parser.add_argument("--predict-calls", type=int, default=100)
     parser.add_argument("--no-predict", action="store_true")
     parser.add_argument("--lerobot", action="store_true", help="also time LeRobot's ACTPolicy (torch) here")
+    parser.add_argument("--lerobot-only", action="store_true",
+                        help="time only LeRobot's ACTPolicy (no jax import; for an environment without jaxact)")
     args = parser.parse_args(argv)
     args.image_size = tuple(args.image_size)
+    if args.tiny:
+        if args.image_size == (480, 640):
+            args.image_size = (48, 64)
+        args.batch, args.steps, args.warmup, args.predict_calls = 2, 2, 1, 3
+    if args.lerobot_only:
+        out = {"benchmark": "act_train_step", "tiny_smoke_check": bool(args.tiny), "timed_steps": args.steps,
+               "config": {"image_size": list(args.image_size), "batch": args.batch, "cameras": len(CAMERA_KEYS)},
+               "lerobot": {"tf32_on": bench_lerobot(args, tf32=True), "tf32_off": bench_lerobot(args, tf32=False)}}
+        print(json.dumps(out))
+        return 0
 
     import jax
 
     from jaxact.models import act
 
-    if args.tiny:
-        config = act.ACTConfig(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2,
-                               n_vae_encoder_layers=2, chunk_size=10, n_action_steps=10,
-                               image_shapes=((48, 64), (48, 64)))
-        if args.image_size == (480, 640):
-            args.image_size = (48, 64)
-        args.batch, args.steps, args.warmup, args.predict_calls = 2, 2, 1, 3
-    else:
-        config = act.ACTConfig(image_shapes=(args.image_size, args.image_size))
+    config = act.ACTConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, image_keys=CAMERA_KEYS,
+                           image_shapes=(args.image_size, args.image_size), **(TINY_OVERRIDES if args.tiny else {}))
     norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
                                      "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
     device = jax.local_devices()[0]
@@ -268,8 +280,10 @@ def main(argv=None) -> int:
     for dtype in args.dtypes:
         out["jaxact"][dtype] = bench_jaxact(args, config, dtype, norm_stats)
     if args.lerobot:
-        out["lerobot"] = {"tf32_on": bench_lerobot(args, config, tf32=True),
-                          "tf32_off": bench_lerobot(args, config, tf32=False)}
+        out["lerobot"] = {"tf32_on": bench_lerobot(args, tf32=True), "tf32_off": bench_lerobot(args, tf32=False)}
+        if out["lerobot"]["tf32_on"]["params"] != out["config"]["params"]:
+            raise SystemExit(f"LeRobot's model has {out['lerobot']['tf32_on']['params']} parameters, jaxact's "
+                             f"{out['config']['params']}: not the same model")
         base = out["lerobot"]["tf32_on"]["train_steps_per_s"]
         out["speedup_vs_lerobot_tf32_on"] = {d: r["train_steps_per_s"] / base for d, r in out["jaxact"].items()}
     print(json.dumps(out))
