@@ -1,9 +1,9 @@
 """ResNet-18 (NHWC, frozen BN) against a float64 numpy reference, and torch-free torchvision weight loading."""
 
-import io
 import pickle
 import struct
 import zipfile
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -299,3 +299,19 @@ def test_safetensors_round_trip_and_malformed_header(tmp_path):
     short.write_bytes(struct.pack("<Q", len(header)) + header + b"\0" * 8)
     with pytest.raises(TensorFileError, match=r"'w' data_offsets"):
         read_safetensors(short)
+
+
+def test_reads_files_written_by_real_torch_save():
+    # Made by tests/fixtures/make_torch_pth_fixture.py with torch 2.11 (views sharing a storage, fp16, bf16,
+    # bool, uint8, an int64 scalar, a Parameter, the state_dict _metadata; and a {"state_dict": ...} wrapping).
+    folder = Path(__file__).resolve().parents[1] / "fixtures" / "torch_pth"
+    expected = dict(np.load(folder / "expected.npz"))
+    for name in ("state_dict.pth", "wrapped.pth"):
+        tensors = read_torch_state_dict(folder / name)
+        assert sorted(tensors) == sorted(expected), name
+        for key, want in expected.items():
+            assert tensors[key].dtype == want.dtype and tensors[key].shape == want.shape, (name, key)
+            np.testing.assert_array_equal(tensors[key], want, err_msg=f"{name}: {key}")
+    assert read_torch_state_dict(folder / "state_dict.pth")["bfloat16"].dtype == np.float32
+    with pytest.raises(TensorFileError, match=r"legacy\.pth: not a zip-format"):
+        read_torch_state_dict(folder / "legacy.pth")
