@@ -30,10 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxact.features import ACTION, ACTION_IS_PAD, OBS_STATE
+from jaxact.features import ACTION, OBS_STATE
 from jaxact.models.policy import Execution, Policy, PolicyError, dataclass_from_dict
 
-__all__ = ["MODEL_TYPES", "POLICY_DIR", "TrainedPolicy", "act_loss_fn", "model_config_for", "init_variables",
+__all__ = ["MODEL_TYPES", "POLICY_DIR", "TrainedPolicy", "model_config_for", "init_variables",
            "build_policy", "train_policy", "load_policy", "policy_from_checkpoint"]
 
 MODEL_TYPES = ("act", "bc")
@@ -55,35 +55,6 @@ def _model_module(model_type: str):
 def _config_class(model_type: str):
     module = _model_module(model_type)
     return module.ACTConfig if model_type == "act" else module.BCConfig
-
-
-# ------------------------------------------------------------------------------------------------ losses
-def act_loss_fn(config, norm_stats: Mapping[str, Mapping[str, Any]]):
-    """``loss_fn(variables, batch, rng, train) -> (loss, metrics)`` for ``fit`` from ``act.act_loss``.
-
-    ``variables`` is ``{"params", "constants"}``. In eval mode (``train=False``) the metrics also hold ``mae``: the
-    mean absolute error of the predicted chunk in raw units (degrees, gripper 0-100) over the valid (non-padded)
-    entries, which ``fit`` uses for early stopping and the best checkpoint.
-    """
-    from jaxact.models.act import act_chunk, act_loss
-
-    stats = {key: {name: np.asarray(value, np.float32) for name, value in entry.items() if name in ("mean", "std")}
-             for key, entry in norm_stats.items()}
-
-    def loss_fn(variables, batch, rng, train):
-        params, constants = variables["params"], variables.get("constants", {})
-        loss, metrics = act_loss(params, batch, rng, config, train, constants=constants, norm_stats=stats)
-        if not train:
-            predicted = act_chunk(params, config, stats, batch, constants=constants)
-            target = jnp.asarray(batch[ACTION], jnp.float32)
-            pad = jnp.asarray(batch[ACTION_IS_PAD], bool) if ACTION_IS_PAD in batch else jnp.zeros(target.shape[:2], bool)
-            valid = (~pad)[..., None].astype(jnp.float32)
-            metrics = dict(metrics)
-            metrics["mae"] = jnp.sum(jnp.abs(predicted - target) * valid) / jnp.maximum(
-                1.0, valid.sum() * target.shape[-1])
-        return loss, metrics
-
-    return loss_fn
 
 
 # ----------------------------------------------------------------------------------------- model configs
@@ -171,26 +142,24 @@ class TrainedPolicy:
     norm_stats: dict
 
 
-def train_policy(dataset, run_dir: str | os.PathLike, *, model_type: str = "act",
+def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, model_type: str = "act",
                  model_overrides: Mapping[str, Any] | None = None, train_config=None,
                  split: Sequence[float] = (0.8, 0.2, 0.0), split_seed: int = 0,
                  image_size: tuple[int, int] | None = None, backbone_weights: str | os.PathLike | None = None,
-                 loader_overrides: Mapping[str, Any] | None = None, resume: bool = False,
-                 progress: bool = True) -> TrainedPolicy:
-    """Train an ACT or BC policy on a LeRobotDataset and save the best checkpoint's policy to ``run_dir/policy``.
+                 cache_dir: str | None = None, resume: bool = False, progress: bool = True) -> TrainedPolicy:
+    """Train an ACT or BC policy on a LeRobotDataset folder; save the best checkpoint's policy to ``run_dir/policy``.
 
-    dataset: a dataset folder or an opened ``LeRobotDataset``. model_overrides: fields of ``ACTConfig`` /
-    ``BCConfig`` (the dataset fills state/action widths and cameras). train_config: a ``TrainConfig`` (default:
-    ``TrainConfig.act_study()`` / ``TrainConfig.bc_study()``). split: (train, val, test) fractions or counts of
-    whole episodes (``split_episodes``); validation runs on the val episodes when there are any. image_size:
-    (height, width) the loader resizes frames to (None: native). loader_overrides: ``LoaderConfig`` fields.
+    model_overrides: fields of ``ACTConfig`` / ``BCConfig`` (the dataset fills state/action widths and cameras).
+    train_config: a ``TrainConfig`` (default ``TrainConfig.act_study()`` / ``TrainConfig.bc_study()``).
+    split: (train, val, test) fractions or counts of whole episodes (``split_episodes``, seeded by ``split_seed``,
+    which also seeds the sample order); validation runs on the val episodes when there are any. image_size:
+    (height, width) the loader resizes frames to (None: native). backbone_weights: a local torchvision
+    ResNet-18 file (nothing is downloaded). cache_dir: memory-map the decoded frames there instead of RAM.
     """
-    from jaxact.data import Loader, LoaderConfig, open_dataset, split_episodes
-    from jaxact.models.train import TrainConfig, fit
+    from jaxact.models.train import TrainConfig, act_loss_fn, dataset_loaders, fit
 
     if model_type not in MODEL_TYPES:
         raise PolicyError(f"model_type {model_type!r} is unknown; expected one of {MODEL_TYPES}")
-    ds = open_dataset(dataset) if isinstance(dataset, (str, os.PathLike)) else dataset
     run_dir = Path(run_dir)
     if train_config is None:
         train_config = TrainConfig.act_study() if model_type == "act" else TrainConfig.bc_study()
@@ -200,28 +169,22 @@ def train_policy(dataset, run_dir: str | os.PathLike, *, model_type: str = "act"
         backbone_weights = None
     if model_type == "act" and backbone_weights is not None:
         model_overrides.setdefault("pretrained_backbone_weights", "ResNet18_Weights.IMAGENET1K_V1")
-    config = model_config_for(ds, model_type, model_overrides, image_size)
-    episodes = split_episodes(ds.episode_indices, tuple(split), seed=split_seed)
-    horizon = config.chunk_size
-    loader_fields = dict(batch_size=train_config.batch_size, action_horizon=horizon, image_size=image_size,
-                         seed=split_seed, repeat=True)
-    loader_fields.update(loader_overrides or {})
-    train_loader = Loader(ds, LoaderConfig(**loader_fields), episodes=episodes["train"])
-    val_loader = None
+    from jaxact.data import open_dataset
+
+    config = model_config_for(open_dataset(dataset), model_type, model_overrides, image_size)
+    ds, episodes, train_loader, val_loader = dataset_loaders(
+        dataset, batch_size=train_config.batch_size, action_horizon=config.chunk_size, image_size=image_size,
+        split=tuple(split), seed=split_seed, cache_dir=cache_dir)
     try:
-        if episodes["val"].size:
-            val_fields = dict(loader_fields, shuffle=False, drop_last=False, repeat=False)
-            val_loader = Loader(ds, LoaderConfig(**val_fields), episodes=episodes["val"])
-        dataset_stats = train_loader.norm_stats
         if model_type == "act":
             from jaxact.models.act import act_norm_stats
 
-            norm_stats = act_norm_stats(dataset_stats, config)
+            norm_stats = act_norm_stats(train_loader.norm_stats, config)
             loss_fn = act_loss_fn(config, norm_stats)
         else:
             from jaxact.models.bc import bc_loss_fn
 
-            norm_stats = {key: dict(value) for key, value in dataset_stats.items()}
+            norm_stats = {key: dict(value) for key, value in train_loader.norm_stats.items()}
             loss_fn = bc_loss_fn(config, norm_stats)
         init_size = image_size or (config.image_shapes[0] if model_type == "act" else config.image_size)
         variables = init_variables(model_type, config, train_config.seed, backbone_weights, tuple(init_size))
