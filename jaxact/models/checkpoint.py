@@ -31,6 +31,9 @@ __all__ = ["Checkpointer", "CheckpointError"]
 
 ITEMS = ("state", "loader", "meta")
 _STATE_FIELDS = ("params", "constants", "opt_state", "step", "rng")
+# Training settings that change the numbers of a resumed run (steps, periods and loggers may change freely).
+_NUMERIC_TRAIN_FIELDS = ("batch_size", "seed", "optimizer", "lr", "backbone_lr", "weight_decay", "betas", "adam_eps",
+                         "grad_clip_norm", "compute_dtype", "data_parallel")
 
 
 class CheckpointError(ValueError):
@@ -191,7 +194,7 @@ class Checkpointer:
                 )
         saved_train = meta.get("train_config", {})
         current = _jsonable(run_config.get("train_config", {}))
-        changed = sorted(k for k in set(saved_train) | set(current) if saved_train.get(k) != current.get(k))
+        changed = sorted(k for k in _NUMERIC_TRAIN_FIELDS if saved_train.get(k) != current.get(k))
         if changed:
             warnings.warn(f"resuming {step_dir} with changed training settings {changed}", stacklevel=3)
 
