@@ -253,8 +253,10 @@ class RenderScene:
                    background: Sequence[float] = (0.0, 0.0, 0.0), znear_m: float | None = None) -> RenderScene:
         """Collect the geoms to draw.
 
-        A geom is drawn when its group is in ``groups`` (MuJoCo's default visible groups 0-2), its alpha is
-        positive, and ``geom_filter(mj_model, geom_id)`` (if given) is True. Drawn geoms must be primitives
+        A geom is drawn when its group is in ``groups`` (MuJoCo's default visible groups 0-2) and
+        ``geom_filter(mj_model, geom_id)`` (if given) is True; one whose alpha is 0 (in the model, or per world
+        in a ``geom_rgba`` override) is kept in the scene but hidden, so a world can show it by colour
+        alone. Drawn geoms must be primitives
         (plane, sphere, capsule, ellipsoid, cylinder, box); a drawn mesh/hfield/sdf raises ``RenderError``
         naming it (exclude it with ``groups`` or ``geom_filter``). Colours follow MuJoCo (geom rgba, or the
         material's when the geom keeps the default rgba); a plane's 2D RGB texture is sampled (nearest texel)
@@ -264,7 +266,7 @@ class RenderScene:
         groups = tuple(int(g) for g in groups)
         drawn = []
         for geom_id in range(mj_model.ngeom):
-            if int(mj_model.geom_group[geom_id]) not in groups or _default_rgba(mj_model, geom_id)[3] <= 0:
+            if int(mj_model.geom_group[geom_id]) not in groups:
                 continue
             if geom_filter is not None and not geom_filter(mj_model, geom_id):
                 continue
@@ -645,7 +647,6 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
         raise RenderError(f"light must be a jaxact.sim.render.Light, got {type(light).__name__}; build one from "
                           f"model light fields with Light.from_model(mj_model, light_dir=..., light_diffuse=...)")
     pos, mat = _drawn_poses(scene, geom_xpos, geom_xmat)
-    visible = None  # every drawn geom
     if geom_rgba is None:
         rgba_drawn = scene.rgba
     else:
@@ -654,7 +655,7 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
             raise RenderError(f"geom_rgba has shape {geom_rgba.shape}; expected ({scene.ngeom}, 4), one RGBA per "
                               f"model geom")
         rgba_drawn = geom_rgba[np.asarray(scene.geom_ids)]
-        visible = rgba_drawn[:, 3] > 0
+    visible = rgba_drawn[:, 3] > 0
     if supersample < 1:
         raise RenderError(f"supersample must be a positive number of samples per pixel side, got {supersample}")
     if pixels_per_pass is not None and pixels_per_pass <= 0:

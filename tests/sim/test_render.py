@@ -276,6 +276,14 @@ def test_geom_rgba_override_recolours_and_alpha_zero_hides_geom_and_its_shadow()
     hidden[1, 3] = 0.0
     floor_only = _render(model, data, "cam", 16, 16, light=light, shadows=True, geom_rgba=hidden)
     np.testing.assert_array_equal(floor_only, np.full((16, 16, 3), round(0.5 * 0.9 * 255)))  # lit, unshadowed
+    # a geom transparent in the model stays in the scene, hidden until a world gives it an alpha
+    model.geom_rgba[1, 3] = 0.0
+    scene = RenderScene.from_model(model)
+    assert scene.geom_ids == (0, 1)
+    np.testing.assert_array_equal(_render(model, data, "cam", 16, 16, light=light, shadows=True, scene=scene),
+                                  floor_only)
+    np.testing.assert_array_equal(_render(model, data, "cam", 16, 16, light=light, shadows=True, scene=scene,
+                                          geom_rgba=recoloured), image)
 
 
 def test_vmap_over_worlds_equals_per_world_renders_and_compiles_once():
