@@ -18,22 +18,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
-import jax
-
-from jaxact.features import ACTION, OBS_STATE
-from jaxact.models.act import ACTConfig, act_norm_stats, init_act, make_act_policy
-from jaxact.models.resnet import CONSTANTS
-from jaxact.models.train import (
-    TrainConfig,
-    act_loss_fn,
-    add_train_arguments,
-    dataset_loaders,
-    fit,
-    split_from_args,
-    train_config_from_args,
-)
+from jaxact.models.pipeline import train_policy
+from jaxact.models.train import TrainConfig, add_train_arguments, split_from_args, train_config_from_args
 
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2)
 
@@ -57,43 +44,22 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     train_config = train_config_from_args(TrainConfig.act_study(), args)
     chunk_size = args.chunk_size or (10 if args.tiny else 100)
+    overrides = dict(chunk_size=chunk_size, use_vae=not args.no_vae, compute_dtype=train_config.compute_dtype,
+                     optimizer_lr=train_config.lr, optimizer_lr_backbone=train_config.backbone_lr,
+                     optimizer_weight_decay=train_config.weight_decay, **(TINY if args.tiny else {}))
     if args.temporal_ensemble_coeff is not None:
-        n_action_steps = 1
+        overrides.update(temporal_ensemble_coeff=args.temporal_ensemble_coeff, n_action_steps=1)
     else:
-        n_action_steps = args.n_action_steps or chunk_size
-    image_size = tuple(args.image_size) if args.image_size else None
-    ds, episodes, train_loader, val_loader = dataset_loaders(
-        args.dataset, batch_size=train_config.batch_size, action_horizon=chunk_size, image_size=image_size,
-        split=split_from_args(args.split), seed=args.seed, cache_dir=args.cache_dir)
-    try:
-        shapes = tuple(image_size or tuple(ds.features[key]["shape"][:2]) for key in ds.camera_keys)
-        config = ACTConfig(
-            state_dim=int(ds.features[OBS_STATE]["shape"][0]), action_dim=int(ds.features[ACTION]["shape"][0]),
-            image_keys=ds.camera_keys, image_shapes=shapes, chunk_size=chunk_size, n_action_steps=n_action_steps,
-            temporal_ensemble_coeff=args.temporal_ensemble_coeff, use_vae=not args.no_vae,
-            optimizer_lr=train_config.lr, optimizer_lr_backbone=train_config.backbone_lr,
-            optimizer_weight_decay=train_config.weight_decay, compute_dtype=train_config.compute_dtype,
-            pretrained_backbone_weights="ResNet18_Weights.IMAGENET1K_V1" if args.backbone_weights else None,
-            **(TINY if args.tiny else {}),
-        )
-        norm_stats = act_norm_stats(train_loader.norm_stats, config)
-        params, constants = init_act(jax.random.key(train_config.seed), config, backbone_weights=args.backbone_weights)
-        print(f"dataset {ds.root}: {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.fps} fps; "
-              f"train {episodes['train'].tolist()}, val {episodes['val'].tolist()}, test {episodes['test'].tolist()}")
-        result = fit(train_config, act_loss_fn(config, norm_stats), {"params": params, CONSTANTS: constants},
-                     train_loader, val_data=val_loader, run_dir=args.run_dir, norm_stats=norm_stats,
-                     model_type="act", model_config=config, resume=args.resume, progress=not args.no_progress)
-    finally:
-        train_loader.close()
-        if val_loader is not None:
-            val_loader.close()
-    best = result.best_variables()
-    policy_dir = Path(args.run_dir) / "policy"
-    if policy_dir.exists():
-        policy_dir = Path(args.run_dir) / f"policy_step{result.step}"
-    make_act_policy(config, best["params"], best.get(CONSTANTS, {}), norm_stats).save(policy_dir)
+        overrides["n_action_steps"] = args.n_action_steps or chunk_size
+    trained = train_policy(args.dataset, args.run_dir, model_type="act", model_overrides=overrides,
+                           train_config=train_config, split=split_from_args(args.split), split_seed=args.seed,
+                           image_size=tuple(args.image_size) if args.image_size else None,
+                           backbone_weights=args.backbone_weights, cache_dir=args.cache_dir, resume=args.resume,
+                           progress=not args.no_progress)
+    result = trained.fit
     summary = {"steps": result.step, "stopped_early": result.stopped_early, "best_step": result.best_step,
-               "best_val_mae": result.best_val_mae, "policy": str(policy_dir), "run_dir": str(result.run_dir)}
+               "best_val_mae": result.best_val_mae, "policy": str(trained.policy_dir), "run_dir": str(trained.run_dir),
+               "split": {name: episodes.tolist() for name, episodes in trained.split.items()}}
     print(json.dumps(summary))
     return summary
 

@@ -17,19 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
-import jax
-
-from jaxact.models.bc import BCConfig, bc_init, bc_loss_fn, make_bc_policy
-from jaxact.models.train import (
-    TrainConfig,
-    add_train_arguments,
-    dataset_loaders,
-    fit,
-    split_from_args,
-    train_config_from_args,
-)
+from jaxact.models.pipeline import train_policy
+from jaxact.models.train import TrainConfig, add_train_arguments, split_from_args, train_config_from_args
 
 
 def parse_args(argv=None):
@@ -47,39 +37,24 @@ def parse_args(argv=None):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    train_config = train_config_from_args(TrainConfig.bc_study(), args)
-    overrides = dict(image_size=tuple(args.image_size), pretrained_backbone=args.backbone_weights)
+    image_size = tuple(args.image_size)
+    overrides = {"image_size": image_size}
     if args.tiny:
         overrides.update(backbone="tiny", hidden_dims=(32, 16))
     if args.chunk_size > 1:
         overrides.update(chunk_size=args.chunk_size, n_action_steps=args.n_action_steps or args.chunk_size,
                          ema_alpha=args.ema_alpha)
     elif args.ema_alpha is not None:
-        overrides.update(ema_alpha=args.ema_alpha)
-
-    ds, episodes, train_loader, val_loader = dataset_loaders(
-        args.dataset, batch_size=train_config.batch_size, action_horizon=args.chunk_size,
-        image_size=tuple(args.image_size), split=split_from_args(args.split), seed=args.seed, cache_dir=args.cache_dir)
-    try:
-        state_dim = int(ds.features["observation.state"]["shape"][0])
-        action_dim = int(ds.features["action"]["shape"][0])
-        config = BCConfig(image_keys=ds.camera_keys, state_dim=state_dim, action_dim=action_dim, **overrides)
-        norm_stats = train_loader.norm_stats
-        print(f"dataset {ds.root}: {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.fps} fps; "
-              f"train {episodes['train'].tolist()}, val {episodes['val'].tolist()}, test {episodes['test'].tolist()}")
-        result = fit(train_config, bc_loss_fn(config, norm_stats), bc_init(jax.random.key(train_config.seed), config),
-                     train_loader, val_data=val_loader, run_dir=args.run_dir, norm_stats=norm_stats, model_type="bc",
-                     model_config=config, resume=args.resume, progress=not args.no_progress)
-    finally:
-        train_loader.close()
-        if val_loader is not None:
-            val_loader.close()
-    policy_dir = Path(args.run_dir) / "policy"
-    if policy_dir.exists():
-        policy_dir = Path(args.run_dir) / f"policy_step{result.step}"
-    make_bc_policy(config, result.best_variables(), norm_stats).save(policy_dir)
+        overrides["ema_alpha"] = args.ema_alpha
+    trained = train_policy(args.dataset, args.run_dir, model_type="bc", model_overrides=overrides,
+                           train_config=train_config_from_args(TrainConfig.bc_study(), args),
+                           split=split_from_args(args.split), split_seed=args.seed, image_size=image_size,
+                           backbone_weights=args.backbone_weights, cache_dir=args.cache_dir, resume=args.resume,
+                           progress=not args.no_progress)
+    result = trained.fit
     summary = {"steps": result.step, "stopped_early": result.stopped_early, "best_step": result.best_step,
-               "best_val_mae": result.best_val_mae, "policy": str(policy_dir), "run_dir": str(result.run_dir)}
+               "best_val_mae": result.best_val_mae, "policy": str(trained.policy_dir), "run_dir": str(trained.run_dir),
+               "split": {name: episodes.tolist() for name, episodes in trained.split.items()}}
     print(json.dumps(summary))
     return summary
 

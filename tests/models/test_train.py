@@ -296,13 +296,24 @@ def test_train_bc_example_end_to_end_and_resume(tmp_path):
 
 
 def test_train_act_example_end_to_end(tmp_path):
+    # As a user runs it: a command line. ResNet-18 + transformer compile slowly on a CPU, so this process compiles
+    # with XLA's LLVM optimisation off (same program, same results up to float rounding; about half the time).
+    import os
+    import subprocess
+
     from jaxact.models.policy import Policy
 
-    summary = run_example("train_act", [DATASET, "--run-dir", str(tmp_path), "--tiny", "--steps", "2",
-                                        "--batch-size", "2", "--image-size", "32", "32", "--split", "3", "0", "0",
-                                        "--log-every", "1", "--no-progress"])
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"))
+    command = [sys.executable, "examples/train_act.py", DATASET, "--run-dir", str(tmp_path), "--tiny", "--steps", "2",
+               "--batch-size", "2", "--image-size", "32", "32", "--split", "3", "0", "0", "--log-every", "1",
+               "--no-progress"]
+    done = subprocess.run(command, cwd=Path(__file__).parents[2], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
     assert summary["steps"] == 2 and summary["best_step"] is None  # no validation split: the final state
     records = read_metrics(tmp_path / "metrics.jsonl")
     assert [r["step"] for r in records] == [1, 2] and {"l1_loss", "kld_loss"} <= set(records[0])
+    assert (tmp_path / "loss.png").exists() and (tmp_path / "norm_stats.json").exists()
     policy = Policy.load(summary["policy"])
     assert (policy.spec.chunk_size, policy.execution.n_action_steps, policy.model_type) == (10, 10, "act")
