@@ -223,3 +223,40 @@ def test_legacy_buffers_left_at_inf_are_refused(tmp_path):
     write_safetensors(folder / "model.safetensors", tensors)
     with pytest.raises(lerobot_io.LeRobotCheckpointError, match="buffer_observation_state.*infinite"):
         lerobot_io.read_lerobot(folder)
+
+
+def _random_variables(config, seed=0):
+    """Random arrays with the shapes of init_act(config) (no model run)."""
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(lambda key: act.init_act(key, config), jax.random.key(0))
+    return jax.tree.map(lambda s: rng.standard_normal(s.shape).astype(np.float32), shapes)
+
+
+@pytest.mark.parametrize("config", [
+    act.ACTConfig(),
+    act.ACTConfig(pre_norm=True, env_state_dim=3, n_decoder_layers=2, image_keys=("observation.images.top",),
+                  image_shapes=((96, 96),)),
+    act.ACTConfig(use_vae=False, dim_model=64, n_heads=4),
+], ids=["default", "pre_norm_env_state", "no_vae"])
+def test_state_dict_mapping_is_a_bijection(config):
+    params, constants = _random_variables(config)
+    tensors = lerobot_io.flax_to_torch_state_dict(params, constants, config)
+    if config == act.ACTConfig():
+        assert len(tensors) == 234  # LeRobot's state_dict for the default config
+        assert tensors["model.vae_encoder_pos_enc"].shape == (1, 102, 512)
+        assert tensors["model.encoder.layers.3.self_attn.in_proj_weight"].shape == (1536, 512)
+        assert tensors["model.encoder_img_feat_input_proj.weight"].shape == (512, 512, 1, 1)
+        assert sum(1 for k in tensors if k.startswith("model.backbone.")) == 100
+    if config.pre_norm:
+        assert "model.encoder.norm.weight" in tensors and "model.vae_encoder.norm.bias" in tensors
+        assert "model.encoder_env_state_input_proj.weight" in tensors
+    if not config.use_vae:
+        assert not any(k.startswith("model.vae_encoder") for k in tensors)
+    back_params, back_constants = lerobot_io.torch_state_dict_to_flax(tensors, config)
+    jax.tree.map(np.testing.assert_array_equal, back_params, params)
+    jax.tree.map(np.testing.assert_array_equal, back_constants, constants)
+    # q/k/v are the row blocks of in_proj_weight, in that order, transposed and split into heads.
+    attn = params["encoder"]["layers_0"]["self_attn"]
+    packed = tensors["model.encoder.layers.0.self_attn.in_proj_weight"]
+    d, heads = config.dim_model, config.n_heads
+    np.testing.assert_array_equal(packed[d:2 * d].T.reshape(d, heads, d // heads), attn["key"]["kernel"])
