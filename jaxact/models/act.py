@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import os
 from collections.abc import Mapping
@@ -157,8 +156,9 @@ class ACTConfig:
             fail("vision_backbone", "'resnet18' (the only backbone jaxact implements)")
         if self.replace_final_stride_with_dilation:
             fail("replace_final_stride_with_dilation", "False (torchvision's BasicBlock does not support dilation)")
-        if self.feedforward_activation not in ("relu", "gelu", "glu"):
-            fail("feedforward_activation", "'relu', 'gelu' or 'glu'")
+        if self.feedforward_activation not in ("relu", "gelu"):
+            # LeRobot also names "glu", but F.glu halves the width and its linear2 (F -> D) then fails.
+            fail("feedforward_activation", "'relu' or 'gelu' (LeRobot's 'glu' cannot run: it halves linear2's input)")
         if not 0.0 <= self.dropout < 1.0:
             fail("dropout", "a probability in [0, 1)")
         if len(self.image_keys) != len(self.image_shapes):
@@ -299,7 +299,7 @@ def _xavier_uniform(fan_in: int, fan_out: int):
     return _uniform(math.sqrt(6.0 / (fan_in + fan_out)))
 
 
-def _dense(features: int, fan_in: int, name: str, dtype, xavier: bool = False) -> nn.Dense:
+def _dense(features: int, fan_in: int, name: str | None, dtype, xavier: bool = False) -> nn.Dense:
     kernel_init = _xavier_uniform(fan_in, features) if xavier else _torch_linear_kernel_init()
     return nn.Dense(features, kernel_init=kernel_init, bias_init=_torch_bias_init(fan_in), dtype=dtype, name=name)
 
@@ -350,11 +350,7 @@ class MultiheadAttention(nn.Module):
 
 
 def _activation(name: str, x):
-    if name == "relu":
-        return nn.relu(x)
-    if name == "gelu":
-        return nn.gelu(x, approximate=False)
-    return nn.glu(x, axis=-1)
+    return nn.relu(x) if name == "relu" else nn.gelu(x, approximate=False)  # torch's F.gelu is the exact erf form
 
 
 class FeedForward(nn.Module):
@@ -370,7 +366,7 @@ class FeedForward(nn.Module):
         hidden = _dense(c.dim_feedforward, c.dim_model, "linear1", dtype, self.xavier)(x)
         hidden = _activation(c.feedforward_activation, hidden)
         hidden = nn.Dropout(c.dropout)(hidden, deterministic=deterministic)
-        return _dense(c.dim_model, hidden.shape[-1], "linear2", dtype, self.xavier)(hidden)
+        return _dense(c.dim_model, c.dim_feedforward, "linear2", dtype, self.xavier)(hidden)
 
 
 class EncoderLayer(nn.Module):

@@ -66,6 +66,8 @@ def test_default_config_values():
     ({"n_obs_steps": 2}, "n_obs_steps"),
     ({"image_keys": (), "image_shapes": ()}, "image_keys"),
     ({"l1_reduction": "sum"}, "l1_reduction"),
+    ({"feedforward_activation": "glu"}, "feedforward_activation"),
+    ({"compute_dtype": "float16"}, "compute_dtype"),
 ])
 def test_config_rejects_bad_values(changes, field):
     with pytest.raises(act.ACTConfigError, match=rf"ACTConfig\.{field}="):
