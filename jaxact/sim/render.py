@@ -75,8 +75,8 @@ class Light:
     diffuse: (L, 3) diffuse RGB intensity; specular: (L, 3) specular RGB intensity.
     cast_shadow: (L,) bool, whether the light casts shadows (when rendering with ``shadows=True``).
     ambient: (3,) ambient RGB intensity, applied once.
-    headlight_diffuse, headlight_specular: (3,) a directional light travelling along each camera's view
-    direction, as MuJoCo's headlight (never shadowed: it shines from the eye).
+    headlight_diffuse, headlight_specular: (3,) a directional light travelling along each camera's optical
+    axis, as MuJoCo's headlight (never shadowed: it shines from the eye).
     """
 
     direction: jax.Array
@@ -129,7 +129,7 @@ class Light:
 
         Directional lights stay directional; spot and point lights become point lights (no cone, no
         attenuation). Ambient is the headlight's ambient plus every active light's; the headlight
-        (``visual/headlight``, when active) shines along each camera's view direction. A model without
+        (``visual/headlight``, when active) shines along each camera's optical axis. A model without
         active lights gets only its headlight, as in MuJoCo.
 
         The keyword arrays (nlight, 3), e.g. a world's randomised ``mjx.Model`` fields, replace the model's
@@ -571,8 +571,11 @@ def _texture_rgb(scene: RenderScene, idx, local, gtype):
 
 
 def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direction, t, idx, *, shadows: bool,
-           visible=None):
-    """Linear RGB (R, 3) in [0, 1] of each ray's nearest hit; background where missed."""
+           visible=None, camera_back):
+    """Linear RGB (R, 3) in [0, 1] of each ray's nearest hit; background where missed.
+
+    camera_back: (1, 3) the camera's +z axis (towards the viewer), the direction to the headlight.
+    """
     hit = jnp.isfinite(t)
     t_safe = jnp.where(hit, t, 0.0)
     idx = jnp.where(hit, idx, 0)
@@ -584,10 +587,13 @@ def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direc
     if scene.textured:
         base = base * _texture_rgb(scene, idx, local, gtype)
     spec_strength, exponent = scene.specular[idx][:, None], (scene.shininess[idx] * 128.0)[:, None]
-    # the headlight travels along the view ray: Lambert n.(-d), half vector = -d
-    n_dot_view = jnp.maximum(-_rowdot(normal, direction), 0.0)
-    diffuse_sum = light.ambient + light.headlight_diffuse * n_dot_view
-    specular_sum = light.headlight_specular * spec_strength * jnp.power(n_dot_view, exponent)
+    # the headlight travels along the optical axis (MuJoCo: a directional light fixed in the eye frame)
+    head_lambert = jnp.maximum(_rowdot(normal, camera_back), 0.0)
+    head_half = camera_back - direction
+    head_half = head_half / jnp.maximum(jnp.sqrt(_rowdot(head_half, head_half)), _TINY)
+    head_spec = jnp.where(head_lambert > 0, jnp.power(jnp.maximum(_rowdot(normal, head_half), 0.0), exponent), 0.0)
+    diffuse_sum = light.ambient + light.headlight_diffuse * head_lambert
+    specular_sum = light.headlight_specular * spec_strength * head_spec
     shadow_origin = points + _SHADOW_BIAS_M * normal
     for i in range(light.num_lights):
         if light.is_point[i]:
@@ -661,13 +667,15 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
     if pixels_per_pass is not None and pixels_per_pass <= 0:
         raise RenderError(f"pixels_per_pass must be positive or None, got {pixels_per_pass}")
     origin = jnp.asarray(cam_pos, jnp.float32).reshape(1, 3)
+    camera_back = jnp.asarray(cam_xmat, jnp.float32).reshape(3, 3)[:, 2].reshape(1, 3)
     # the centres of a grid `supersample` times finer are the stratified sub-samples of each pixel
     fine_height, fine_width = height * supersample, width * supersample
     direction = camera_rays(cam_xmat, fovy_deg, fine_height, fine_width)
 
     def trace(direction):
         t, idx = _nearest(scene, pos, mat, origin, direction, jnp.float32(scene.znear_m), visible=visible)
-        return _shade(scene, pos, mat, light, rgba_drawn, origin, direction, t, idx, shadows=shadows, visible=visible)
+        return _shade(scene, pos, mat, light, rgba_drawn, origin, direction, t, idx, shadows=shadows, visible=visible,
+                      camera_back=camera_back)
 
     num_rays = fine_height * fine_width
     if pixels_per_pass is None or pixels_per_pass >= num_rays:
