@@ -11,3 +11,12 @@ import os
 _FLAG = "--xla_force_host_platform_device_count=2"
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
+
+# The ACT fixtures' LeRobot weights are committed xz-compressed (tests/fixtures/unpack.py); unpack them once.
+import sys as _sys
+from pathlib import Path as _Path
+
+_sys.path.insert(0, str(_Path(__file__).resolve().parent / "fixtures"))
+from unpack import unpack_fixtures as _unpack_fixtures  # noqa: E402
+
+_unpack_fixtures()
