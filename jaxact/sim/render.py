@@ -63,15 +63,26 @@ class RenderError(ValueError):
 # ----------------------------------------------------------------------------------------------- lights
 
 
+
+def _no_cone() -> dict[str, jax.Array]:
+    """Light fields of one light without a spot cone or distance attenuation."""
+    return dict(spot_cos_cutoff=jnp.full((1,), -2.0, jnp.float32), spot_exponent=jnp.zeros((1,), jnp.float32),
+                attenuation=jnp.asarray([[1.0, 0.0, 0.0]], jnp.float32))
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Light:
     """Lights of one world (add a leading axis to every field and ``vmap`` for per-world lighting).
 
-    direction: (L, 3) direction the light travels, for directional lights (need not be unit length).
+    direction: (L, 3) direction the light travels for directional lights, the cone axis for spotlights
+    (need not be unit length).
     position: (L, 3) world position, for point lights.
     is_point: L bools (static, a tuple): True for a point light (uses ``position``), False for directional
     (uses ``direction``; its shadow rays share one direction, which halves their cost).
+    spot_cos_cutoff: (L,) a point light lights only where the angle from ``direction`` has a cosine at least
+    this (-2: no cone); spot_exponent: (L,) the intensity there scales with that cosine to this power.
+    attenuation: (L, 3) a point light's intensity scales by 1 / (a0 + a1 d + a2 d^2) at distance d.
     diffuse: (L, 3) diffuse RGB intensity; specular: (L, 3) specular RGB intensity.
     cast_shadow: (L,) bool, whether the light casts shadows (when rendering with ``shadows=True``).
     ambient: (3,) ambient RGB intensity, applied once.
@@ -88,6 +99,9 @@ class Light:
     ambient: jax.Array
     headlight_diffuse: jax.Array
     headlight_specular: jax.Array
+    spot_cos_cutoff: jax.Array
+    spot_exponent: jax.Array
+    attenuation: jax.Array
 
     @property
     def num_lights(self) -> int:
@@ -107,7 +121,7 @@ class Light:
                      specular=jnp.asarray([specular], jnp.float32), cast_shadow=jnp.asarray([cast_shadow]),
                      ambient=jnp.asarray(ambient, jnp.float32),
                      headlight_diffuse=jnp.asarray(headlight_diffuse, jnp.float32),
-                     headlight_specular=jnp.asarray(headlight_specular, jnp.float32))
+                     headlight_specular=jnp.asarray(headlight_specular, jnp.float32), **_no_cone())
 
     @staticmethod
     def point(position: Sequence[float], *, diffuse: Sequence[float] = (0.7, 0.7, 0.7),
@@ -120,15 +134,15 @@ class Light:
                      diffuse=jnp.asarray([diffuse], jnp.float32), specular=jnp.asarray([specular], jnp.float32),
                      cast_shadow=jnp.asarray([cast_shadow]), ambient=jnp.asarray(ambient, jnp.float32),
                      headlight_diffuse=jnp.asarray(headlight_diffuse, jnp.float32),
-                     headlight_specular=jnp.asarray(headlight_specular, jnp.float32))
+                     headlight_specular=jnp.asarray(headlight_specular, jnp.float32), **_no_cone())
 
     @staticmethod
     def from_model(mj_model: mujoco.MjModel, *, light_dir=None, light_pos=None, light_diffuse=None,
                    light_specular=None, light_ambient=None) -> Light:
         """The model's active lights, in world coordinates at the model's default pose.
 
-        Directional lights stay directional; spot and point lights become point lights (no cone, no
-        attenuation). Ambient is the headlight's ambient plus every active light's; the headlight
+        Directional lights stay directional; spot and point lights are point lights, spots with MuJoCo's
+        cone (``cutoff`` in degrees, ``exponent``) and both with its ``attenuation``. Ambient is the headlight's ambient plus every active light's; the headlight
         (``visual/headlight``, when active) shines along each camera's optical axis. A model without
         active lights gets only its headlight, as in MuJoCo.
 
@@ -145,7 +159,9 @@ class Light:
             none3 = jnp.zeros((0, 3), jnp.float32)
             return Light(direction=none3, position=none3, is_point=(), diffuse=none3, specular=none3,
                          cast_shadow=jnp.zeros((0,), bool), ambient=jnp.asarray(head.ambient * head_on, jnp.float32),
-                         headlight_diffuse=jnp.asarray(head_diffuse), headlight_specular=jnp.asarray(head_specular))
+                         headlight_diffuse=jnp.asarray(head_diffuse), headlight_specular=jnp.asarray(head_specular),
+                         spot_cos_cutoff=jnp.zeros((0,), jnp.float32), spot_exponent=jnp.zeros((0,), jnp.float32),
+                         attenuation=none3)
         data = mujoco.MjData(mj_model)
         mujoco.mj_forward(mj_model, data)
 
@@ -165,6 +181,10 @@ class Light:
                                   f"bodies; only world-body lights can take model-frame overrides")
         ambient = field("light_ambient", light_ambient, mj_model.light_ambient).sum(0) + head.ambient * head_on
         directional = int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+        spot = mj_model.light_type[active] == int(mujoco.mjtLightType.mjLIGHT_SPOT)
+        cos_cutoff = np.where(spot, np.cos(np.deg2rad(mj_model.light_cutoff[active])), -2.0).astype(np.float32)
+        attenuation = np.where((mj_model.light_type[active] == directional)[:, None], np.float32([1, 0, 0]),
+                               mj_model.light_attenuation[active]).astype(np.float32)
         return Light(direction=field("light_dir", light_dir, data.light_xdir),
                      position=field("light_pos", light_pos, data.light_xpos),
                      is_point=tuple(bool(t != directional) for t in mj_model.light_type[active]),
@@ -172,7 +192,9 @@ class Light:
                      specular=field("light_specular", light_specular, mj_model.light_specular),
                      cast_shadow=jnp.asarray(mj_model.light_castshadow[active].astype(bool)),
                      ambient=ambient.astype(jnp.float32), headlight_diffuse=jnp.asarray(head_diffuse),
-                     headlight_specular=jnp.asarray(head_specular))
+                     headlight_specular=jnp.asarray(head_specular), spot_cos_cutoff=jnp.asarray(cos_cutoff),
+                     spot_exponent=jnp.asarray(np.where(spot, mj_model.light_exponent[active], 0.0), jnp.float32),
+                     attenuation=jnp.asarray(attenuation))
 
 
 # ----------------------------------------------------------------------------------------------- scene
@@ -596,13 +618,19 @@ def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direc
     specular_sum = light.headlight_specular * spec_strength * head_spec
     shadow_origin = points + _SHADOW_BIAS_M * normal
     for i in range(light.num_lights):
+        axis = light.direction[i][None] / jnp.sqrt(_dot(light.direction[i], light.direction[i]))
         if light.is_point[i]:
             to_light = light.position[i] - points
             dist = jnp.sqrt(_rowdot(to_light, to_light))
             to_light, t_max = to_light / jnp.maximum(dist, _TINY), dist[:, 0]
+            a0, a1, a2 = light.attenuation[i, 0], light.attenuation[i, 1], light.attenuation[i, 2]
+            cos_axis = -_rowdot(to_light, axis)
+            in_cone = cos_axis >= light.spot_cos_cutoff[i]
+            cone = jnp.where(light.spot_cos_cutoff[i] < -1.0, 1.0,
+                             jnp.where(in_cone, jnp.power(jnp.maximum(cos_axis, 0.0), light.spot_exponent[i]), 0.0))
+            strength = cone / jnp.maximum(a0 + (a1 + a2 * dist) * dist, _TINY)
         else:  # one direction for every pixel: (1, 3)
-            to_light = -light.direction[i][None] / jnp.sqrt(_dot(light.direction[i], light.direction[i]))
-            t_max = jnp.inf
+            to_light, t_max, strength = -axis, jnp.inf, 1.0
         lambert = jnp.maximum(_rowdot(normal, to_light), 0.0)
         half = to_light - direction
         half = half / jnp.maximum(jnp.sqrt(_rowdot(half, half)), _TINY)
@@ -614,8 +642,8 @@ def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direc
                                   skip_planes=True)
             blocked = (t_block < t_max) & light.cast_shadow[i]
             lit = jnp.where(blocked[:, None], 0.0, 1.0)
-        diffuse_sum = diffuse_sum + light.diffuse[i] * lambert * lit
-        specular_sum = specular_sum + light.specular[i] * spec * lit
+        diffuse_sum = diffuse_sum + light.diffuse[i] * (lambert * lit * strength)
+        specular_sum = specular_sum + light.specular[i] * (spec * lit * strength)
     emission = scene.emission[idx][:, None]
     colour = base * (diffuse_sum + emission) + specular_sum
     return jnp.where(hit[:, None], colour, scene.background)

@@ -265,6 +265,29 @@ def test_point_light_lambert_and_checker_texture():
     assert image[15, 15, 0] > image[4, 4, 0] > 0
 
 
+def test_spotlight_cone_exponent_and_attenuation_follow_mujoco_light_fields():
+    height_m, cutoff_deg, exponent = 0.5, 25.0, 2.0
+    model, data = _model(f'<light name="spot" pos="0.1 0 {height_m}" dir="0 0 -1" cutoff="{cutoff_deg}" '
+                         f'exponent="{exponent}" attenuation="1 0 2" diffuse="0.8 0.8 0.8" specular="0 0 0"/>'
+                         '<geom type="plane" size="0 0 1" rgba="0.9 0.9 0.9 1"/>'
+                         '<camera name="cam" pos="0 0 1" fovy="80"/>',
+                         '<visual><headlight ambient="0.1 0.1 0.1" diffuse="0 0 0" specular="0 0 0"/></visual>')
+    light = Light.from_model(model)
+    assert light.is_point == (True,)
+    image = _render(model, data, "cam", 32, 32, light=light).astype(float)
+    rays = np.asarray(render.camera_rays(data.cam_xmat[0], model.cam_fovy[0], 32, 32))
+    hits = render.cast_rays(RenderScene.from_model(model), data.geom_xpos, data.geom_xmat, data.cam_xpos[0], rays)
+    points = data.cam_xpos[0] + np.asarray(hits.distance)[:, None] * rays
+    to_light = np.array([0.1, 0.0, height_m]) - points
+    dist = np.linalg.norm(to_light, axis=1)
+    cos = to_light[:, 2] / dist  # = Lambert factor and cosine to the cone axis
+    angle_deg = np.degrees(np.arccos(cos))
+    expected = 0.9 * (0.1 + 0.8 * cos * np.where(angle_deg < cutoff_deg, cos ** exponent, 0.0) / (1 + 2 * dist ** 2))
+    clear_of_rim = np.abs(angle_deg - cutoff_deg) > 1.0
+    assert np.sum(angle_deg < cutoff_deg - 1) > 20 and np.sum(angle_deg > cutoff_deg + 1) > 20
+    np.testing.assert_allclose(image[..., 0].reshape(-1)[clear_of_rim], 255 * expected[clear_of_rim], atol=1.0)
+
+
 def test_geom_rgba_override_recolours_and_alpha_zero_hides_geom_and_its_shadow():
     model, data = _model('<geom type="plane" size="1 1 0.1" rgba="0.5 0.5 0.5 1"/>'
                          '<geom type="sphere" size="0.1" pos="0 0 0.3" rgba="1 0 0 1"/><camera name="cam" pos="0 0 1"/>')
