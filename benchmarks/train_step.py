@@ -9,7 +9,7 @@ Prints one JSON line. For each jaxact dtype: train steps/s (after warm-up, ``blo
 state), peak device memory (``device.memory_stats()``), model FLOPs per step from the compiled step's
 ``cost_analysis()``, MFU = FLOPs x steps/s / the card's peak (dense bf16 tensor-core peak for bf16; TF32 peak for
 fp32, which XLA and LeRobot's default TF32 use on Ampere/Hopper), and ``predict_chunk`` latency at batch 1
-(p50/p90, host numpy in -> host numpy out, as a robot loop calls it). The jaxact step is
+(p50/p90, host numpy in -> host numpy out, as a robot loop calls it). Each dtype runs in a fresh process. The jaxact step is
 ``jaxact.models.train.make_train_step`` (LeRobot's optimizer preset: clip 10 + AdamW 1e-5, wd 1e-4) over
 ``--devices`` GPUs (data parallel; global batch = batch x devices). LeRobot's step is ``lerobot-train``'s
 update: forward (with its ``.item()`` loss reads), backward, ``clip_grad_norm_(10)``, AdamW step, zero_grad,
@@ -21,6 +21,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -28,6 +30,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# Allocate on demand (JAX would otherwise reserve 75% of the GPU, leaving torch little in a --lerobot run).
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 # Dense peak FLOP/s by device kind (no sparsity): (bf16 tensor core, tf32 tensor core). H100 SXM / H200 share them.
 PEAK_FLOPS = {
@@ -241,7 +245,11 @@ def main(argv=None) -> int:
     parser.add_argument("--lerobot", action="store_true", help="also time LeRobot's ACTPolicy (torch) here")
     parser.add_argument("--lerobot-only", action="store_true",
                         help="time only LeRobot's ACTPolicy (no jax import; for an environment without jaxact)")
-    args = parser.parse_args(argv)
+    parser.add_argument("--in-process", action="store_true",
+                        help="run the jaxact dtypes in this process (their peak memory then accumulates)")
+    parser.add_argument("--child-dtype", help=argparse.SUPPRESS)  # one jaxact dtype in a fresh process
+    raw_argv = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(raw_argv)
     args.image_size = tuple(args.image_size)
     if args.tiny:
         if args.image_size == (480, 640):
@@ -276,8 +284,21 @@ def main(argv=None) -> int:
         "timed_steps": args.steps,
         "jaxact": {},
     }
+    if args.child_dtype:
+        print(json.dumps(bench_jaxact(args, config, args.child_dtype, norm_stats)))
+        return 0
     for dtype in args.dtypes:
-        out["jaxact"][dtype] = bench_jaxact(args, config, dtype, norm_stats)
+        if args.in_process:
+            out["jaxact"][dtype] = bench_jaxact(args, config, dtype, norm_stats)
+            continue
+        # A fresh process per dtype: its own compile cache and a peak-memory counter that starts at zero.
+        child_argv = [a for a in raw_argv if a not in ("--lerobot",)] + ["--child-dtype", dtype]
+        child = subprocess.run([sys.executable, str(Path(__file__).resolve()), *child_argv], capture_output=True,
+                               text=True)
+        lines = [line for line in child.stdout.splitlines() if line.startswith("{")]
+        if child.returncode != 0 or not lines:
+            raise SystemExit(f"jaxact {dtype} benchmark failed (exit {child.returncode}):\n{child.stderr[-4000:]}")
+        out["jaxact"][dtype] = json.loads(lines[-1])
     if args.lerobot:
         out["lerobot"] = {"tf32_on": bench_lerobot(args, tf32=True), "tf32_off": bench_lerobot(args, tf32=False)}
         if out["lerobot"]["tf32_on"]["params"] != out["config"]["params"]:
