@@ -48,6 +48,7 @@ from jaxact.data.video import (
     TOLERANCE_S,
     ContainerCache,
     decode_frames_at,
+    decode_frames_into,
     decode_image_bytes,
     iter_frames,
     probe_video,
@@ -815,6 +816,54 @@ class LeRobotDataset:
             tolerance_s=self.tolerance_s,
             episode_index=int(episode_index),
             frame_indices=self._columns["frame_index"][rows],
+        )
+
+    def decode_episode_frames(
+        self,
+        episode_index: int,
+        camera_key: str,
+        out: np.ndarray,
+        *,
+        size: tuple[int, int] | None = None,
+        threads: int | None = None,
+        stop=None,
+    ) -> int:
+        """Decode the episode's T frames of ``camera_key`` into ``out``, uint8 (T, h, w, 3); returns frames written.
+
+        The frames :meth:`iter_episode_frames` yields, each converted once straight into its row (the loader's
+        cache fill). ``threads``: FFmpeg decoder and swscale threads (None: FFmpeg's defaults). ``stop()``, asked
+        before each frame, ends the decode early when it returns True.
+        """
+        self._check_camera(camera_key)
+        position = self._position(episode_index)
+        rows = np.arange(self._row_from[position], self._row_to[position])
+        if camera_key in self.image_keys:
+            if out.dtype != np.uint8 or out.ndim != 4 or out.shape[0] != rows.size:
+                raise ValueError(
+                    f"decode_episode_frames: out must be uint8 ({rows.size}, h, w, 3), got {out.dtype} {out.shape}"
+                )
+            count = 0
+            for frame in self._iter_images(camera_key, position, rows, size):
+                if stop is not None and stop():
+                    break
+                if frame.shape != out.shape[1:]:
+                    raise DatasetError(
+                        f"{self.root}: column {camera_key!r} episode {int(episode_index)} frame "
+                        f"{int(self._columns['frame_index'][rows[count]])} is {frame.shape}, expected {out.shape[1:]}"
+                    )
+                out[count] = frame
+                count += 1
+            return count
+        return decode_frames_into(
+            self._video_file[camera_key][position],
+            self._video_times(camera_key, position, rows),
+            out,
+            size=size,
+            tolerance_s=self.tolerance_s,
+            episode_index=int(episode_index),
+            frame_indices=self._columns["frame_index"][rows],
+            threads=threads,
+            stop=stop,
         )
 
     def _iter_images(self, key: str, position: int, rows: np.ndarray, size) -> Iterator[np.ndarray]:

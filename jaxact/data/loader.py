@@ -16,9 +16,15 @@ How it works:
   ``(seed, e)`` alone, so a run that resumes at ``(epoch, position)`` yields exactly the batches the uninterrupted
   run would have yielded.
 - Frames are decoded **once**: at construction, ``num_decode_workers`` threads decode each (episode, camera)
-  sequentially with ``ds.iter_episode_frames`` (resized while decoding) into one uint8 array per camera,
-  ``(num_samples, H, W, 3)``, in RAM or, with ``cache_dir``, in a memory-mapped file per camera. Batches of the
-  first epoch wait only for the episodes they need; every later batch is a fancy-indexing gather from the cache.
+  sequentially with ``ds.decode_episode_frames`` (resized while decoding, each frame converted straight into its
+  cache row; datasets without it: ``ds.iter_episode_frames``) into one uint8 array per camera,
+  ``(num_samples, H, W, 3)``, in RAM (an anonymous memory mapping) or, with ``cache_dir``, in a memory-mapped file
+  per camera. Before decoding an episode its worker faults the episode's cache pages in with one
+  ``madvise(MADV_POPULATE_WRITE)`` (Linux >= 5.14; elsewhere pages fault on first write): a page fault per 4 KiB
+  during the copy cost about 0.5 ms per 480x640 frame, a quarter of its decode. Each decoder gets
+  ``max(1, CPUs // decode threads)`` FFmpeg threads, so the workers never oversubscribe the cores (libdav1d
+  otherwise starts about 1.5 threads per core in every decoder). Batches of the first epoch wait only for the
+  episodes they need; every later batch is a fancy-indexing gather from the cache.
 - The cache must hold every frame: when it does not fit in ``cache_budget_mb`` (RAM) or on the disk under
   ``cache_dir``, the constructor raises ``CacheBudgetError`` naming the megabytes needed, before decoding anything.
   There is no eviction: random sampling over all frames would re-decode whole episodes for nearly every batch.
@@ -30,8 +36,11 @@ from __future__ import annotations
 
 import atexit
 import collections
+import ctypes
 import dataclasses
+import mmap
 import os
+import sys
 import queue
 import shutil
 import tempfile
@@ -43,7 +52,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from jaxact.data.errors import DatasetError
-from jaxact.data.stats import aggregate_stats, compute_episode_stats
+from jaxact.data.stats import aggregate_stats, compute_episode_stats, image_moments
 from jaxact.features import ACTION, ACTION_IS_PAD, OBS_STATE
 
 __all__ = [
@@ -57,6 +66,42 @@ __all__ = [
 
 _MB = 1 << 20
 _POLL_S = 0.05  # how often waiting threads look at the stop flag
+
+
+_MADV_POPULATE_WRITE = 23  # <linux/mman.h>, Linux >= 5.14 (not exported by Python 3.11's mmap module)
+_madvise = None
+if sys.platform.startswith("linux"):
+    try:
+        _madvise = ctypes.CDLL(None, use_errno=True).madvise  # a CDLL call releases the GIL
+        _madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+        _madvise.restype = ctypes.c_int
+    except (OSError, AttributeError):
+        _madvise = None
+
+
+def prefault(array: np.ndarray) -> bool:
+    """Fault in the pages under a C-contiguous array, writable, in one system call; True when it did.
+
+    ``madvise(MADV_POPULATE_WRITE)`` maps every page without touching its bytes (the contents are unchanged), at a
+    fraction of the cost of one fault per page during the first write. False (nothing done) where the platform or
+    kernel lacks it; the pages then fault on first write as usual.
+    """
+    global _madvise
+    if _madvise is None or array.size == 0 or not array.flags.c_contiguous:
+        return False
+    start = array.ctypes.data
+    aligned = start - start % mmap.PAGESIZE
+    if _madvise(aligned, start + array.nbytes - aligned, _MADV_POPULATE_WRITE) != 0:
+        if ctypes.get_errno() == 22:  # EINVAL: a kernel older than 5.14; stop trying
+            _madvise = None
+        return False
+    return True
+
+
+def _anonymous_array(shape: tuple[int, ...]) -> np.ndarray:
+    """A zeroed uint8 array of ``shape`` in its own page-aligned anonymous mapping (pages fault in on use)."""
+    nbytes = int(np.prod(shape))
+    return np.frombuffer(mmap.mmap(-1, max(nbytes, 1)), dtype=np.uint8, count=nbytes).reshape(shape)
 
 
 class CacheBudgetError(ValueError):
@@ -405,7 +450,7 @@ class Loader:
                 )
             for key in self.camera_keys:
                 h, w = self._image_hw[key]
-                self._cache[key] = np.empty((self.num_samples, h, w, 3), dtype=np.uint8)
+                self._cache[key] = _anonymous_array((self.num_samples, h, w, 3))
             return
         if os.path.exists(config.cache_dir) and not os.path.isdir(config.cache_dir):
             raise ValueError(f"LoaderConfig.cache_dir={config.cache_dir!r} exists and is not a folder")
@@ -432,8 +477,9 @@ class Loader:
         self._decode_futures: list[Future] = []
         if not self.camera_keys:
             return
-        num_workers = self.config.num_decode_workers or available_cpus()
-        self._decode_pool = _WorkerPool(min(num_workers, num_episodes * len(self.camera_keys)), "jaxact-decode")
+        num_workers = min(self.config.num_decode_workers or available_cpus(), num_episodes * len(self.camera_keys))
+        self._decoder_threads = max(1, available_cpus() // num_workers)
+        self._decode_pool = _WorkerPool(num_workers, "jaxact-decode")
         for position in range(num_episodes):
             for key in self.camera_keys:
                 self._decode_futures.append(self._decode_pool.submit(self._decode_episode, position, key))
@@ -447,29 +493,16 @@ class Loader:
             length = int(self.episode_lengths[position])
             start = int(self.episode_starts[position])
             rows = self._cache[camera_key][start:start + length]
-            h, w = self._image_hw[camera_key]
-            count = 0
-            frames = self._ds.iter_episode_frames(episode_index, camera_key, size=self.config.image_size)
-            try:
-                for frame in frames:
-                    if self._stop.is_set():
-                        raise _Stopped()
-                    if count >= length:
-                        raise DatasetError(
-                            f"{self._ds.root}: episode {episode_index} camera {camera_key!r} decoded more than "
-                            f"its {length} frames"
-                        )
-                    if frame.shape != (h, w, 3) or frame.dtype != np.uint8:
-                        raise DatasetError(
-                            f"{self._ds.root}: episode {episode_index} camera {camera_key!r} frame {count} is "
-                            f"{frame.dtype} {frame.shape}, expected uint8 {(h, w, 3)}"
-                        )
-                    rows[count] = frame
-                    count += 1
-            finally:
-                close = getattr(frames, "close", None)
-                if close is not None:
-                    close()
+            prefault(rows)
+            if hasattr(self._ds, "decode_episode_frames"):
+                count = self._ds.decode_episode_frames(
+                    episode_index, camera_key, rows, size=self.config.image_size, threads=self._decoder_threads,
+                    stop=self._stop.is_set,
+                )
+                if self._stop.is_set():
+                    raise _Stopped()
+            else:
+                count = self._copy_frames(episode_index, camera_key, rows)
             if count != length:
                 raise DatasetError(
                     f"{self._ds.root}: episode {episode_index} camera {camera_key!r} decoded {count} frames, "
@@ -487,6 +520,34 @@ class Loader:
             self._cameras_done[position] += 1
             self._num_cached_frames += length
             self._decode_cond.notify_all()
+
+    def _copy_frames(self, episode_index: int, camera_key: str, rows: np.ndarray) -> int:
+        """Copies ``ds.iter_episode_frames`` into ``rows`` (datasets without ``decode_episode_frames``)."""
+        length = len(rows)
+        h, w = self._image_hw[camera_key]
+        count = 0
+        frames = self._ds.iter_episode_frames(episode_index, camera_key, size=self.config.image_size)
+        try:
+            for frame in frames:
+                if self._stop.is_set():
+                    raise _Stopped()
+                if count >= length:
+                    raise DatasetError(
+                        f"{self._ds.root}: episode {episode_index} camera {camera_key!r} decoded more than "
+                        f"its {length} frames"
+                    )
+                if frame.shape != (h, w, 3) or frame.dtype != np.uint8:
+                    raise DatasetError(
+                        f"{self._ds.root}: episode {episode_index} camera {camera_key!r} frame {count} is "
+                        f"{frame.dtype} {frame.shape}, expected uint8 {(h, w, 3)}"
+                    )
+                rows[count] = frame
+                count += 1
+        finally:
+            close = getattr(frames, "close", None)
+            if close is not None:
+                close()
+        return count
 
     def _wait_for_episodes(self, positions: np.ndarray) -> None:
         """Blocks until the given episodes are in the cache; re-raises a decode error."""
@@ -515,11 +576,15 @@ class Loader:
 
     @property
     def norm_stats(self) -> dict[str, dict[str, np.ndarray]]:
-        """Stats of this loader's episodes only (give it the training split), by ``jaxact.data.stats`` (LeRobot's
-        per-episode stats, then aggregated): ``observation.state`` and ``action`` from the parquet columns, each
-        camera per channel ((3, 1, 1), in [0, 1]) from the cache at training resolution; each {"mean", "std",
-        "min", "max", "count", "q01" ... "q99"}. Computed on first access (waits for the cache to be full; the
-        image stats run on the decode threads), then kept."""
+        """Stats of this loader's episodes only (give it the training split), per episode then aggregated as
+        LeRobot does (``jaxact.data.stats``).
+
+        ``observation.state`` and ``action``: LeRobot's per-episode stats of the parquet columns, {"mean", "std",
+        "min", "max", "count", "q01" ... "q99"}. Each camera: {"mean", "std", "min", "max", "count"} per channel,
+        (3, 1, 1) in [0, 1], over LeRobot's sampled frames and strided pixels of the cache (training resolution),
+        by :func:`jaxact.data.stats.image_moments` (exact 256-bin counts; no image quantiles, which normalisation
+        never reads). Computed lazily on first access, after the cache is full, on the idle decode threads (so
+        the first pass decodes at full speed), then kept."""
         if self._norm_stats is None:
             features = {key: self._ds.features[key] for key in (OBS_STATE, ACTION)}
             per_episode = []
@@ -529,21 +594,22 @@ class Loader:
                 per_episode.append(
                     compute_episode_stats({OBS_STATE: self._state[rows], ACTION: self._action[rows]}, features)
                 )
-            self.wait_until_cached()
-            # Image stats per (episode, camera) from the cache, on the (now idle) decode threads.
-            jobs = [(position, key) for position in range(self.episodes.size) for key in self.camera_keys]
-            futures = [self._decode_pool.submit(self._episode_image_stats, *job) for job in jobs]
-            for (position, key), future in zip(jobs, futures):
-                per_episode[position][key] = future.result()
+            if self.camera_keys:
+                self.wait_until_cached()
+                jobs = [(position, key) for position in range(self.episodes.size) for key in self.camera_keys]
+                futures = [self._decode_pool.submit(self._episode_image_stats, *job) for job in jobs]
+                for (position, key), future in zip(jobs, futures):
+                    per_episode[position][key] = future.result()
             self._norm_stats = aggregate_stats(per_episode)
         return self._norm_stats
 
     def _episode_image_stats(self, position: int, camera_key: str) -> dict[str, np.ndarray]:
-        """LeRobot's per-episode stats of one camera's cached (T, H, W, 3) uint8 frames (per channel, in [0, 1])."""
+        """Per-channel moments of one camera's cached (T, H, W, 3) uint8 frames of one episode, in [0, 1]."""
         self._check_open()
         start = int(self.episode_starts[position])
         rows = self._cache[camera_key][start:start + int(self.episode_lengths[position])]
-        return compute_episode_stats({camera_key: rows}, {camera_key: self._ds.features[camera_key]})[camera_key]
+        is_depth = bool((self._ds.features[camera_key].get("info") or {}).get("is_depth_map", False))
+        return image_moments(rows, is_depth_map=is_depth)
 
     # -- order and position -------------------------------------------------------------------------------------
 

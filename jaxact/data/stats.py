@@ -97,8 +97,8 @@ def _histogram_quantile(hist: np.ndarray, edges: np.ndarray, target_count: float
     return edges[idx] + (target_count - below) / in_bin * (edges[idx + 1] - edges[idx])
 
 
-def _column_stats(rows: np.ndarray) -> dict[str, np.ndarray]:
-    """Statistics of an (N, D) array over its rows, each (D,); ``count`` is (1,) = N."""
+def _column_stats(rows: np.ndarray, quantiles: bool = True) -> dict[str, np.ndarray]:
+    """Statistics of an (N, D) array over its rows, each (D,); ``count`` is (1,) = N (no q-keys unless quantiles)."""
     num_rows, num_columns = rows.shape
     if num_rows < 2:
         # Too few samples for a histogram: exact moments, every quantile set to the mean.
@@ -110,7 +110,7 @@ def _column_stats(rows: np.ndarray) -> dict[str, np.ndarray]:
             "std": np.std(rows, axis=0),
             "count": np.array([num_rows]),
         }
-        for key in QUANTILE_KEYS:
+        for key in QUANTILE_KEYS if quantiles else ():
             out[key] = mean.copy()
         return out
 
@@ -120,6 +120,8 @@ def _column_stats(rows: np.ndarray) -> dict[str, np.ndarray]:
     col_min = np.min(rows, axis=0)
     col_max = np.max(rows, axis=0)
     std = np.sqrt(np.maximum(0, mean_of_squares - mean**2))
+    if not quantiles:
+        return {"min": col_min, "max": col_max, "mean": mean, "std": std, "count": np.array([num_rows])}
 
     quantiles: list[list] = [[] for _ in QUANTILES]
     for column in range(num_columns):
@@ -134,10 +136,11 @@ def _column_stats(rows: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def numeric_stats(values: np.ndarray) -> dict[str, np.ndarray]:
+def numeric_stats(values: np.ndarray, quantiles: bool = True) -> dict[str, np.ndarray]:
     """Statistics of one numeric feature over an episode's frames.
 
     ``values``: (T,) for a scalar feature (stats of shape (1,)) or (T, ..., D) (stats over the last axis, (D,)).
+    ``quantiles=False`` leaves out q01 ... q99 (the histogram pass); the other statistics are the same numbers.
     """
     values = np.asarray(values)
     if values.ndim == 0 or values.shape[0] == 0:
@@ -145,17 +148,17 @@ def numeric_stats(values: np.ndarray) -> dict[str, np.ndarray]:
     if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
         raise StatsError(f"numeric feature values hold non-finite entries (NaN or inf), shape {values.shape}")
     if values.ndim == 1:
-        out = _column_stats(values.reshape(-1, 1))
+        out = _column_stats(values.reshape(-1, 1), quantiles)
         return {key: value if key == "count" else value.reshape(1) for key, value in out.items()}
     num_frames = values.shape[0]
     if num_frames < 2:
         # LeRobot reduces a single frame over axis 0 only, keeping the trailing shape.
         out = {name: reduce(values, axis=0) for name, reduce in (("min", np.min), ("max", np.max))}
         out.update(mean=np.mean(values, axis=0), std=np.std(values, axis=0), count=np.array([num_frames]))
-        for key in QUANTILE_KEYS:
+        for key in QUANTILE_KEYS if quantiles else ():
             out[key] = out["mean"].copy()
         return out
-    out = _column_stats(values.reshape(-1, values.shape[-1]))
+    out = _column_stats(values.reshape(-1, values.shape[-1]), quantiles)
     out["count"] = np.array([num_frames])
     return out
 
@@ -196,18 +199,83 @@ def image_stats(frames_hwc: np.ndarray | Sequence[np.ndarray], is_depth_map: boo
     return image_stats_from_samples(np.stack(picked), is_depth_map=is_depth_map)
 
 
+def _sampled_frames(frames_hwc, is_depth_map: bool) -> np.ndarray:
+    """The frames (and pixels) LeRobot's image statistics read: (S, h, w, C), sampled in time, strided in space."""
+    num_frames = len(frames_hwc)
+    if num_frames == 0:
+        raise StatsError("camera feature has no frames")
+    indices = image_sample_indices(num_frames)
+    if isinstance(frames_hwc, np.ndarray):
+        if frames_hwc.ndim != 4 or (frames_hwc.dtype != np.uint8 and not is_depth_map):
+            raise StatsError(f"camera frames: expected (T, H, W, C) uint8, got {frames_hwc.dtype} {frames_hwc.shape}")
+        picked = frames_hwc[indices]
+    else:
+        picked = []
+        for i in indices:
+            frame = np.asarray(frames_hwc[int(i)])
+            if frame.ndim != 3 or (frame.dtype != np.uint8 and not is_depth_map):
+                raise StatsError(
+                    f"camera frame {int(i)}: expected (H, W, C) uint8, got {frame.dtype} of shape {frame.shape}"
+                )
+            picked.append(frame)
+        picked = np.stack(picked)
+    height, width = picked.shape[1:3]
+    if max(height, width) >= _DOWNSAMPLE_THRESHOLD_PX:
+        factor = int((width if width > height else height) / _DOWNSAMPLE_TARGET_PX)
+        picked = picked[:, ::factor, ::factor]
+    return picked
+
+
+def image_moments(frames_hwc: np.ndarray | Sequence[np.ndarray], is_depth_map: bool = False) -> dict[str, np.ndarray]:
+    """``min``, ``max``, ``mean``, ``std`` (each (C, 1, 1), in [0, 1]) and ``count`` of one camera over an episode.
+
+    The same frames and pixels as :func:`image_stats` (LeRobot's sampling), without its quantiles: uint8 frames are
+    reduced through a 256-bin count per channel, so every moment is exact (integer sums, one rounding), where
+    :func:`image_stats` rounds in float32 (they agree to about 1e-7). Depth maps: float64 reductions, raw units.
+    """
+    picked = _sampled_frames(frames_hwc, is_depth_map)
+    channels = picked.shape[-1]
+    out: dict[str, list] = {"min": [], "max": [], "mean": [], "std": []}
+    if picked.dtype == np.uint8:
+        levels = np.arange(256, dtype=np.int64)
+        for channel in range(channels):
+            counts = np.bincount(picked[..., channel].ravel(), minlength=256).astype(np.int64)
+            present = np.flatnonzero(counts)
+            total, first, second = int(counts.sum()), int(counts @ levels), int(counts @ (levels * levels))
+            out["min"].append(present[0] / 255.0)
+            out["max"].append(present[-1] / 255.0)
+            out["mean"].append(first / total / 255.0)
+            # Population variance from exact integer sums: (N * sum v^2 - (sum v)^2) / N^2.
+            out["std"].append(np.sqrt((total * second - first * first) / (total * total)) / 255.0)
+    else:
+        scale = 1.0 if is_depth_map else 255.0
+        pixels = picked.reshape(-1, channels).astype(np.float64)
+        out["min"] = list(pixels.min(axis=0) / scale)
+        out["max"] = list(pixels.max(axis=0) / scale)
+        out["mean"] = list(pixels.mean(axis=0) / scale)
+        out["std"] = list(pixels.std(axis=0) / scale)
+    result = {key: np.asarray(values, dtype=np.float64).reshape(channels, 1, 1) for key, values in out.items()}
+    result["count"] = np.array([picked.shape[0]])
+    return result
+
+
 # --------------------------------------------------------------------------------------------------------
 # Public API
 # --------------------------------------------------------------------------------------------------------
 
 
-def compute_episode_stats(episode: Mapping[str, np.ndarray], features: Mapping[str, Mapping]) -> dict:
+def compute_episode_stats(
+    episode: Mapping[str, np.ndarray], features: Mapping[str, Mapping], quantiles: bool = True
+) -> dict:
     """Per-feature statistics of one episode, as LeRobot stores them in ``stats/<feature>/<stat>``.
 
     Args:
       episode: ``{feature: values}``; numeric features (T,) or (T, D); image / video features (T, H, W, C) uint8
         frames (a list of (H, W, C) frames works too). String features are skipped.
       features: the dataset's feature dict (``info.json["features"]``); every episode key must be declared.
+      quantiles: False is the fast path (what normalisation needs): no q01 ... q99, and cameras reduced by
+        :func:`image_moments` (exact 256-bin counts, same frames and pixels) instead of LeRobot's histograms;
+        min/max/mean/std/count agree with the default path to about 1e-7. The writer keeps the default.
 
     Returns:
       ``{feature: {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}}`` of numpy arrays,
@@ -228,7 +296,7 @@ def compute_episode_stats(episode: Mapping[str, np.ndarray], features: Mapping[s
                 )
             is_depth = bool((features[key].get("info") or {}).get("is_depth_map", False))
             try:
-                out[key] = image_stats(frames, is_depth_map=is_depth)
+                out[key] = (image_stats if quantiles else image_moments)(frames, is_depth_map=is_depth)
             except StatsError as error:
                 raise StatsError(f"camera feature {key!r}: {error}") from error
         else:
@@ -236,7 +304,7 @@ def compute_episode_stats(episode: Mapping[str, np.ndarray], features: Mapping[s
             if not (np.issubdtype(array.dtype, np.number) or array.dtype == np.bool_):
                 raise StatsError(f"feature {key!r}: expected numeric values, got dtype {array.dtype}")
             try:
-                out[key] = numeric_stats(array)
+                out[key] = numeric_stats(array, quantiles)
             except StatsError as error:
                 raise StatsError(f"feature {key!r}: {error}") from error
     return out
@@ -381,6 +449,7 @@ __all__ = [
     "downsample_for_stats",
     "image_sample_indices",
     "image_stats",
+    "image_moments",
     "image_stats_from_samples",
     "load_norm_stats",
     "num_image_samples",

@@ -7,7 +7,9 @@ frame with the nearest timestamp, requires that distance to be within ``toleranc
 ``frame.to_ndarray(format="rgb24")``. The functions here make the same choice:
 
 - :func:`iter_frames` serves a whole episode with ONE seek at the episode's first timestamp and one forward
-  decode (the loader's fast path); its container is private to the iteration, so iterations may interleave.
+  decode; its container is private to the iteration, so iterations may interleave.
+- :func:`decode_frames_into` does the same into a caller's (T, h, w, 3) array (the loader's fast path: each frame
+  is converted by swscale and copied once, straight into its row; no per-frame array is kept).
 - :func:`decode_frames_at` serves random access (``ds.get``) from a per-thread LRU of open containers.
 
 Frames are uint8 (H, W, 3) RGB, or (h, w, 3) when ``size=(h, w)`` is given (resized by swscale while converting,
@@ -18,7 +20,7 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -47,8 +49,12 @@ class VideoStreamInfo:
     fps: float | None  # average frame rate
 
 
-def _open(path: Path):
-    """Open ``path`` and return (container, its first video stream); DatasetError naming the file otherwise."""
+def _open(path: Path, threads: int | None = None):
+    """Open ``path`` and return (container, its first video stream); DatasetError naming the file otherwise.
+
+    ``threads``: the decoder's thread count (None: FFmpeg's default, as LeRobot opens streams). Threading changes
+    no decoded pixel; a caller that already runs one decoder per core passes 1 to avoid oversubscription.
+    """
     if not path.is_file():
         raise DatasetError(f"{path}: video file does not exist")
     try:
@@ -60,7 +66,10 @@ def _open(path: Path):
         raise DatasetError(f"{path}: has no video stream (is it truncated?); expected one video stream")
     # FFmpeg's default threading (slice threads; libdav1d picks its own) measured faster than frame threading
     # here for both the one-frame random access and the sequential decode.
-    return container, container.streams.video[0]
+    stream = container.streams.video[0]
+    if threads is not None:
+        stream.thread_count = int(threads)
+    return container, stream
 
 
 class ContainerCache:
@@ -133,13 +142,17 @@ def probe_video(path: Path, cache: ContainerCache | None = None) -> VideoStreamI
             container.close()
 
 
-def _to_rgb(frame: av.VideoFrame, size: tuple[int, int] | None) -> np.ndarray:
+def _rgb_view(frame: av.VideoFrame, size: tuple[int, int] | None, threads: int | None = None) -> np.ndarray:
+    """The frame as uint8 (H, W, 3) RGB (or ``size``), a view of swscale's output (rows may be padded)."""
+    options = {} if threads is None else {"threads": int(threads)}
     if size is None or tuple(size) == (frame.height, frame.width):
-        array = frame.to_ndarray(format="rgb24")
-    else:
-        height, width = size
-        array = frame.to_ndarray(format="rgb24", width=width, height=height)
-    return np.ascontiguousarray(array)
+        return frame.to_ndarray(format="rgb24", **options)
+    height, width = size
+    return frame.to_ndarray(format="rgb24", width=width, height=height, **options)
+
+
+def _to_rgb(frame: av.VideoFrame, size: tuple[int, int] | None) -> np.ndarray:
+    return np.ascontiguousarray(_rgb_view(frame, size))
 
 
 def _where(episode_index: int | None, frame_index: int | None) -> str:
@@ -165,14 +178,16 @@ def _nearest_frames(
     Decoded frames arrive in presentation order, so the nearest frame to a query is the last frame before it or
     the first frame at or after it (an exact tie goes to the earlier frame, as LeRobot's argmin does).
     """
-    time_base = stream.time_base
+    # pts * num / den: exact integer product, one correctly rounded division (= float(pts * time_base), without
+    # a Fraction per frame).
+    tb_num, tb_den = stream.time_base.numerator, stream.time_base.denominator
 
     def frame_at(position: int) -> int | None:
         return None if frame_indices is None else int(frame_indices[position])
 
     first_s = float(query_s[0])
     try:
-        container.seek(round(first_s / time_base) - 1, backward=True, any_frame=False, stream=stream)
+        container.seek(round(first_s / stream.time_base) - 1, backward=True, any_frame=False, stream=stream)
     except _AV_ERRORS as error:
         raise DatasetError(
             f"{path}: seeking to t={first_s:.6f} s failed for {_where(episode_index, frame_at(0))} ({error})"
@@ -193,7 +208,7 @@ def _nearest_frames(
                     f"(t={float(query_s[position]):.6f} s): {error}; the file may be truncated or damaged"
                 ) from error
             if frame.pts is not None:
-                return float(frame.pts * time_base), frame
+                return frame.pts * tb_num / tb_den, frame
 
     previous = None
     current = next_frame()
@@ -220,6 +235,17 @@ def _nearest_frames(
         yield position, best[1]
 
 
+def _check_ascending(path: Path, query_s: np.ndarray, episode_index, frame_indices) -> None:
+    steps = np.diff(query_s)
+    if np.any(steps < 0):
+        bad = int(np.argmax(steps < 0)) + 1
+        frame = None if frame_indices is None else int(frame_indices[bad])
+        raise DatasetError(
+            f"{path}: timestamps must not decrease within an episode, but {_where(episode_index, frame)} has "
+            f"t={query_s[bad]:.6f} s after t={query_s[bad - 1]:.6f} s"
+        )
+
+
 def iter_frames(
     path: Path,
     timestamps_s: Sequence[float] | np.ndarray,
@@ -239,20 +265,64 @@ def iter_frames(
     query_s = np.asarray(timestamps_s, dtype=np.float64)
     if query_s.size == 0:
         return
-    steps = np.diff(query_s)
-    if np.any(steps < 0):
-        bad = int(np.argmax(steps < 0)) + 1
-        frame = None if frame_indices is None else int(frame_indices[bad])
-        raise DatasetError(
-            f"{path}: timestamps must not decrease within an episode, but {_where(episode_index, frame)} has "
-            f"t={query_s[bad]:.6f} s after t={query_s[bad - 1]:.6f} s"
-        )
+    _check_ascending(path, query_s, episode_index, frame_indices)
     container, stream = _open(path)
     try:
         for _, frame in _nearest_frames(container, stream, path, query_s, tolerance_s, episode_index, frame_indices):
             yield _to_rgb(frame, size)
     finally:
         container.close()
+
+
+def decode_frames_into(
+    path: Path,
+    timestamps_s: Sequence[float] | np.ndarray,
+    out: np.ndarray,
+    *,
+    size: tuple[int, int] | None = None,
+    tolerance_s: float = TOLERANCE_S,
+    episode_index: int | None = None,
+    frame_indices: Sequence[int] | None = None,
+    threads: int | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> int:
+    """Decode the frame of each timestamp into ``out[i]``, ``out`` uint8 (T, h, w, 3); returns frames written.
+
+    The frames :func:`iter_frames` yields, chosen and checked the same way (one seek, one forward decode), each
+    converted once, straight into its row. ``threads``: decoder and swscale threads (None: FFmpeg's defaults).
+    ``stop()`` is asked before each frame; when it returns True the decode ends early and the count so far is
+    returned. A frame of another size raises DatasetError naming the file, episode and frame.
+    """
+    path = Path(path)
+    query_s = np.asarray(timestamps_s, dtype=np.float64)
+    if out.dtype != np.uint8 or out.ndim != 4 or out.shape[0] != query_s.size or out.shape[3] != 3:
+        raise ValueError(
+            f"decode_frames_into: out must be uint8 ({query_s.size}, h, w, 3), got {out.dtype} {out.shape}"
+        )
+    if query_s.size == 0:
+        return 0
+    _check_ascending(path, query_s, episode_index, frame_indices)
+    container, stream = _open(path, threads)
+    count = 0
+    try:
+        for position, frame in _nearest_frames(
+            container, stream, path, query_s, tolerance_s, episode_index, frame_indices
+        ):
+            if stop is not None and stop():
+                break
+            rgb = _rgb_view(frame, size, threads)
+            if rgb.shape != out.shape[1:]:
+                where = _where(episode_index, None if frame_indices is None else int(frame_indices[position]))
+                raise DatasetError(
+                    f"{path}: {where} decodes to {rgb.shape[0]}x{rgb.shape[1]} (height x width), expected "
+                    f"{out.shape[1]}x{out.shape[2]}"
+                )
+            out[position] = rgb
+            del rgb  # frees swscale's buffer before the next frame is converted, so the allocator reuses it
+            count += 1
+    finally:
+        container.close()
+    return count
 
 
 def decode_frames_at(

@@ -359,10 +359,13 @@ def test_norm_stats_come_from_the_loader_episodes_only():
     for key in CAMERAS:  # every frame is sampled below 100 frames per episode
         pixels = np.concatenate([ds.frames(e, key) for e in train]).reshape(-1, 3) / 255.0
         assert stats[key]["mean"].shape == (3, 1, 1)
-        np.testing.assert_allclose(stats[key]["mean"].ravel(), pixels.mean(0), rtol=1e-6)
-        np.testing.assert_allclose(stats[key]["std"].ravel(), pixels.std(0), rtol=1e-5)
+        # Exact moments (256-bin counts), pooled over episodes in float64.
+        np.testing.assert_allclose(stats[key]["mean"].ravel(), pixels.mean(0), rtol=1e-12)
+        np.testing.assert_allclose(stats[key]["std"].ravel(), pixels.std(0), rtol=1e-10)
         np.testing.assert_allclose(stats[key]["min"].ravel(), pixels.min(0))
         np.testing.assert_allclose(stats[key]["max"].ravel(), pixels.max(0))
+        assert sorted(stats[key]) == ["count", "max", "mean", "min", "std"]  # no image quantiles
+    assert {"q01", "q50", "q99"} <= set(stats[OBS_STATE]) and {"q01", "q99"} <= set(stats[ACTION])
     everything = np.concatenate([ds.episode_columns(e)[OBS_STATE] for e in ds.episode_indices])
     assert not np.allclose(stats[OBS_STATE]["mean"], everything.mean(0), rtol=1e-3)
 
@@ -547,9 +550,9 @@ def test_norm_stats_of_the_training_split_on_a_real_dataset():
         pixels = np.concatenate(
             [np.stack(list(ds.iter_episode_frames(e, key, size=size))) for e in train]
         ).reshape(-1, 3) / 255.0
-        np.testing.assert_allclose(stats[key]["mean"].ravel(), pixels.mean(0), rtol=1e-6)
-        # LeRobot's std comes from the float32 mean of squares: ~1e-4 off for a channel of small spread.
-        np.testing.assert_allclose(stats[key]["std"].ravel(), pixels.std(0), rtol=1e-5, atol=3e-4)
+        # Exact (integer sums), where LeRobot's float32 mean of squares is ~1e-4 off for a channel of small spread.
+        np.testing.assert_allclose(stats[key]["mean"].ravel(), pixels.mean(0), rtol=1e-12)
+        np.testing.assert_allclose(stats[key]["std"].ravel(), pixels.std(0), rtol=1e-10)
         np.testing.assert_allclose(stats[key]["min"].ravel(), pixels.min(0))
         np.testing.assert_allclose(stats[key]["max"].ravel(), pixels.max(0))
 

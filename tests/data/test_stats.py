@@ -77,6 +77,58 @@ def test_large_frames_are_strided_before_the_statistics():
     assert stats.downsample_for_stats(np.zeros((300, 100, 3), np.uint8)).shape == (3, 150, 50)
 
 
+def _sampled_pixels_f64(frames):
+    """LeRobot's image-stats pixels (sampled frames, strided when a side is >= 300 px) as float64 (N, 3)."""
+    picked = np.stack([stats.downsample_for_stats(frames[i]) for i in stats.image_sample_indices(len(frames))])
+    return picked.transpose(0, 2, 3, 1).reshape(-1, frames.shape[-1]).astype(np.float64)
+
+
+@pytest.mark.parametrize("shape", [(337, 224, 224, 3), (120, 480, 640, 3), (7, 6, 8, 3), (1, 4, 5, 3)])
+def test_fast_image_moments_are_exact_and_agree_with_the_lerobot_path(shape):
+    rng = np.random.default_rng(sum(shape))
+    frames = rng.integers(0, 256, shape, dtype=np.uint8)
+    frames[..., 1] = 100 + frames[..., 1] // 16  # a channel of small spread (where float32 cancellation shows)
+    frames[..., 2] = np.minimum(frames[..., 2], 200)
+    fast = stats.image_moments(frames)
+    pixels = _sampled_pixels_f64(frames) / 255.0
+    assert sorted(fast) == ["count", "max", "mean", "min", "std"]
+    assert {k: v.shape for k, v in fast.items()} == {"count": (1,), **{k: (3, 1, 1) for k in ("max", "mean", "min", "std")}}
+    # Exact: the float64 moments of the very pixels LeRobot's path reads (to the reference's own rounding).
+    np.testing.assert_allclose(fast["mean"].ravel(), pixels.mean(0), rtol=1e-9)
+    np.testing.assert_allclose(fast["std"].ravel(), pixels.std(0), rtol=1e-9)
+    lerobot_path = stats.image_stats(frames)
+    assert fast["count"].tolist() == lerobot_path["count"].tolist() == [stats.num_image_samples(shape[0])]
+    for key in ("min", "max"):
+        np.testing.assert_allclose(fast[key], lerobot_path[key], rtol=0, atol=1e-7)  # float32 k/255 vs float64
+    # The LeRobot path accumulates row by row in float32, as lerobot 0.6.1's stats (its stats.json values) do:
+    # equal to 1e-6 for few pixels, but off by up to ~1e-2 at 5 M pixels per channel (337 frames of 224x224), within
+    # the float32 bound of a naive sum (N * 2**-24 relative). The fast path is the exact value there.
+    num_pixels = pixels.shape[0]
+    tolerance = 1e-6 if num_pixels < 10_000 else num_pixels * 2.0**-24
+    np.testing.assert_allclose(lerobot_path["mean"], fast["mean"], rtol=0, atol=tolerance)
+    np.testing.assert_allclose(lerobot_path["std"], fast["std"], rtol=0, atol=tolerance)
+
+
+def test_fast_path_of_compute_episode_stats_drops_only_the_quantiles():
+    rng = np.random.default_rng(3)
+    features = {"observation.state": {"dtype": "float32", "shape": [2]},
+                "cam": {"dtype": "video", "shape": [16, 20, 3]}, "task": {"dtype": "string", "shape": [1]}}
+    episode = {"observation.state": rng.normal(size=(30, 2)).astype(np.float32),
+               "cam": rng.integers(0, 256, (30, 16, 20, 3), dtype=np.uint8), "task": ["x"] * 30}
+    full = stats.compute_episode_stats(episode, features)
+    fast = stats.compute_episode_stats(episode, features, quantiles=False)
+    assert list(fast) == ["observation.state", "cam"]
+    for key in fast:
+        assert sorted(fast[key]) == ["count", "max", "mean", "min", "std"]
+        for name in fast[key]:
+            # cam std: the full path's float32 mean of squares over 9600 pixels is ~2e-5 off (the fast one is exact).
+            np.testing.assert_allclose(fast[key][name], full[key][name], rtol=1e-4, atol=1e-7, err_msg=(key, name))
+    for name in ("mean", "std", "min", "max"):  # numeric features: the very same computation
+        np.testing.assert_array_equal(fast["observation.state"][name], full["observation.state"][name])
+    with pytest.raises(stats.StatsError, match="expected \\(T, H, W, C\\) uint8"):
+        stats.image_moments(np.zeros((3, 4, 4, 3), np.float32))
+
+
 def test_aggregate_gives_pooled_moments_of_the_concatenated_data():
     rng = np.random.default_rng(1)
     episodes = [rng.normal(i, 1 + i, size=(n, 3)) for i, n in enumerate([5, 40, 17])]
