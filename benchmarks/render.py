@@ -1,6 +1,10 @@
 """Renderer throughput on the SO-101 scene: worlds x cameras images per second; prints one JSON line.
 
     python benchmarks/render.py --worlds 1 16 --height 96 --width 128 [--no-shadows] [--repeats 5]
+                                [--pixels-per-pass 4096] [--supersample 1]
+
+On a GPU try --worlds 1 64 256 1024 4096. "world_frames_per_s" counts worlds rendered per second, each with
+both cameras, i.e. the renderer's share of env-steps/s.
 
 Each world gets its own arm pose (random joint angles) and light; both cameras (top, wrist) are rendered per
 world under one jit(vmap(...)). Timing excludes compilation and includes device synchronisation.
@@ -25,6 +29,9 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=128)
     parser.add_argument("--no-shadows", action="store_true")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--pixels-per-pass", type=int, default=render.DEFAULT_PIXELS_PER_PASS,
+                        help="rays traced per lax.map pass (0: all at once)")
+    parser.add_argument("--supersample", type=int, default=1)
     args = parser.parse_args()
 
     model = so101.load_model()
@@ -37,7 +44,8 @@ def main() -> None:
     def render_world(geom_xpos, geom_xmat, cam_xpos, cam_xmat, light):
         return jnp.stack([render.render_camera(scene, geom_xpos, geom_xmat, cam_xpos[c], cam_xmat[c],
                                                fovy_deg=model.cam_fovy[c], height=args.height, width=args.width,
-                                               light=light, shadows=shadows) for c in cams])
+                                               light=light, shadows=shadows, pixels_per_pass=args.pixels_per_pass or None,
+                                               supersample=args.supersample) for c in cams])
 
     batched = jax.jit(jax.vmap(render_world))
     results = []
@@ -65,6 +73,7 @@ def main() -> None:
                         "world_frames_per_s": round(num_worlds / best, 1)})
     print(json.dumps({"benchmark": "render", "device": str(jax.devices()[0]), "scene_geoms_drawn": scene.num_drawn,
                       "cameras": len(cams), "height": args.height, "width": args.width, "shadows": shadows,
+                      "pixels_per_pass": args.pixels_per_pass, "supersample": args.supersample,
                       "results": results}))
 
 
