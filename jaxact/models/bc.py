@@ -47,7 +47,7 @@ from jaxact.models.policy import (
 )
 from jaxact.models.resnet import CONSTANTS, ResNet18, load_torchvision_resnet18
 
-__all__ = ["BCConfig", "BC", "TinyEncoder", "bc_init", "bc_apply", "bc_loss", "bc_loss_fn", "bc_chunk",
+__all__ = ["BCConfig", "BC", "TinyEncoder", "BCHead", "bc_init", "bc_apply", "bc_loss", "bc_loss_fn", "bc_chunk",
            "make_bc_policy", "MODEL_TYPE"]
 
 MODEL_TYPE = "bc"
@@ -164,10 +164,22 @@ class BC(nn.Module):
             else:
                 features.append(TinyEncoder(config.tiny_features, dtype=self.dtype, name=name)(images[key]))
         x = jnp.concatenate([*features, state.astype(self.dtype)], axis=-1)
+        return BCHead(config, dtype=self.dtype, name="head")(x, train=train)
+
+
+class BCHead(nn.Module):
+    """[features; state] (B, F) -> Dense -> ReLU -> Dropout per hidden width -> Dense K*A -> (B, K, A)."""
+
+    config: BCConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        config = self.config
         for index, width in enumerate(config.hidden_dims):
-            x = nn.relu(nn.Dense(width, dtype=self.dtype, name=f"head_{index}")(x))
+            x = nn.relu(nn.Dense(width, dtype=self.dtype, name=f"dense_{index}")(x))
             x = nn.Dropout(config.dropout, deterministic=not train)(x)
-        x = nn.Dense(config.chunk_size * config.action_dim, dtype=self.dtype, name="action_head")(x)
+        x = nn.Dense(config.chunk_size * config.action_dim, dtype=self.dtype, name="action")(x)
         return x.reshape(x.shape[0], config.chunk_size, config.action_dim)
 
 
@@ -201,8 +213,11 @@ def _check_norm_stats(config: BCConfig, norm_stats) -> None:
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled_init(config: BCConfig):
+def _compiled_init(config: BCConfig, head_only: bool):
     """One compiled init per config (eager init would compile every initializer separately)."""
+    if head_only:  # the encoders come from a file: drawing ~11M random weights per encoder would be wasted
+        features = jnp.zeros((1, len(config.image_keys) * config.feature_dim + config.state_dim), jnp.float32)
+        return jax.jit(lambda key: BCHead(config).init(key, features))
     images = {key: jnp.zeros((1, *config.image_size, 3), jnp.float32) for key in config.image_keys}
     state = jnp.zeros((1, config.state_dim), jnp.float32)
     return jax.jit(lambda key: BC(config).init(key, images, state))
@@ -210,16 +225,16 @@ def _compiled_init(config: BCConfig):
 
 def bc_init(rng: jax.Array, config: BCConfig) -> dict:
     """Variables {"params", "constants"?}; both ResNet encoders get ``config.pretrained_backbone`` if set."""
-    variables = dict(_compiled_init(config)(rng))
-    if config.pretrained_backbone is not None:
-        if config.backbone != "resnet18":
-            raise PolicyError("BCConfig.pretrained_backbone needs backbone='resnet18'")
-        pretrained = load_torchvision_resnet18(config.pretrained_backbone)
-        variables = {collection: dict(tree) for collection, tree in variables.items()}
-        for key in config.image_keys:
-            name = f"backbone_{camera_name(key)}"
-            variables["params"][name] = jax.tree_util.tree_map(jnp.asarray, pretrained["params"])
-            variables[CONSTANTS][name] = jax.tree_util.tree_map(jnp.asarray, pretrained[CONSTANTS])
+    if config.pretrained_backbone is None:
+        return dict(_compiled_init(config, False)(rng))
+    if config.backbone != "resnet18":
+        raise PolicyError("BCConfig.pretrained_backbone needs backbone='resnet18'")
+    pretrained = load_torchvision_resnet18(config.pretrained_backbone)
+    variables = {"params": {"head": _compiled_init(config, True)(rng)["params"]}, CONSTANTS: {}}
+    for key in config.image_keys:  # one copy per camera: the encoders are trained separately
+        name = f"backbone_{camera_name(key)}"
+        variables["params"][name] = jax.tree_util.tree_map(jnp.array, pretrained["params"])
+        variables[CONSTANTS][name] = jax.tree_util.tree_map(jnp.array, pretrained[CONSTANTS])
     return variables
 
 

@@ -36,10 +36,11 @@ def test_study_architecture_and_parameter_count():
                                                                                        0.1, 0.5)
     shapes = jax.eval_shape(lambda key: bc_init(key, config), jax.random.key(0))
     params = shapes["params"]
-    assert params["head_0"]["kernel"].shape == (512 + 512 + 6, 512)
-    assert params["head_1"]["kernel"].shape == (512, 256)
-    assert params["action_head"]["kernel"].shape == (256, 6)
-    assert set(params) == {"backbone_top", "backbone_wrist", "head_0", "head_1", "action_head"}  # two encoders
+    head = params["head"]
+    assert head["dense_0"]["kernel"].shape == (512 + 512 + 6, 512)
+    assert head["dense_1"]["kernel"].shape == (512, 256)
+    assert head["action"]["kernel"].shape == (256, 6)
+    assert set(params) == {"backbone_top", "backbone_wrist", "head"}  # two encoders, not shared
     trainable = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(params))
     # 2 x ResNet-18 convs (11,166,912 each; BN affine frozen) + head 527,872 + 131,328 + 1,542
     assert trainable == 2 * 11_166_912 + 660_742
@@ -47,7 +48,11 @@ def test_study_architecture_and_parameter_count():
 
 
 def test_resnet18_encoders_load_torchvision_weights_and_predict(tmp_path):
-    weights = flax_to_torchvision(jax.jit(init_resnet18)(jax.random.key(3)))
+    rng = np.random.default_rng(3)  # random "torchvision" weights, drawn in numpy (fast)
+    shapes = jax.eval_shape(init_resnet18, jax.random.key(0))
+    weights = flax_to_torchvision(jax.tree_util.tree_map(
+        lambda s: rng.uniform(0.5, 1.5, s.shape).astype(np.float32) if len(s.shape) == 1
+        else rng.normal(0, 0.05, s.shape).astype(np.float32), shapes))
     path = tmp_path / "resnet18.safetensors"
     save_file(weights, str(path))
     config = BCConfig(image_size=(32, 32), pretrained_backbone=str(path))

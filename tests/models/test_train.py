@@ -123,7 +123,7 @@ def test_data_parallel_step_equals_the_single_device_step():
         for _ in range(3):
             state, metrics = step(state, batch)
         if data_parallel:
-            assert len(state.params["head_0"]["kernel"].sharding.device_set) == 2
+            assert len(state.params["head"]["dense_0"]["kernel"].sharding.device_set) == 2
         results.append((jax.device_get(state.params), float(metrics["loss"])))
     (single, single_loss), (parallel, parallel_loss) = results
     np.testing.assert_allclose(single_loss, parallel_loss, rtol=1e-5)
