@@ -2,18 +2,22 @@
 
     python benchmarks/train_step.py                  # default ACT, batch 8, two 480x640 cameras, on the GPU
     python benchmarks/train_step.py --lerobot        # + LeRobot 0.6 ACTPolicy (torch, fp32; TF32 on and off)
+    python benchmarks/train_step.py --lerobot --lerobot-python /venvs/lerobot/bin/python   # torch elsewhere
     python benchmarks/train_step.py --tiny           # CPU smoke check (tiny model, 48x64 images, few steps)
-    python benchmarks/train_step.py --lerobot-only   # LeRobot alone, in an environment without jax
 
 Prints one JSON line. For each jaxact dtype: train steps/s (after warm-up, ``block_until_ready`` on the final
 state), peak device memory (``device.memory_stats()``), model FLOPs per step from the compiled step's
 ``cost_analysis()``, MFU = FLOPs x steps/s / the card's peak (dense bf16 tensor-core peak for bf16; TF32 peak for
 fp32, which XLA and LeRobot's default TF32 use on Ampere/Hopper), and ``predict_chunk`` latency at batch 1
-(p50/p90, host numpy in -> host numpy out, as a robot loop calls it). Each dtype runs in a fresh process. The jaxact step is
+(p50/p90, host numpy in -> host numpy out, as a robot loop calls it). The jaxact step is
 ``jaxact.models.train.make_train_step`` (LeRobot's optimizer preset: clip 10 + AdamW 1e-5, wd 1e-4) over
 ``--devices`` GPUs (data parallel; global batch = batch x devices). LeRobot's step is ``lerobot-train``'s
 update: forward (with its ``.item()`` loss reads), backward, ``clip_grad_norm_(10)``, AdamW step, zero_grad,
-on normalised inputs of the same shapes. Nothing is downloaded (random backbone weights: speed only).
+on normalised inputs of the same shapes, with TF32 on (lerobot-train's default) and off.
+
+One invocation runs everything on the same GPU, one after the other, each part in a fresh child process (so
+each peak-memory counter starts at zero and torch's and jax's CUDA libraries never share a process); the
+parent only collects the JSON. Nothing is downloaded (random backbone weights: speed does not depend on them).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 # Allocate on demand (JAX would otherwise reserve 75% of the GPU, leaving torch little in a --lerobot run).
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never reach the network
 
 # Dense peak FLOP/s by device kind (no sparsity): (bf16 tensor core, tf32 tensor core). H100 SXM / H200 share them.
 PEAK_FLOPS = {
@@ -245,6 +250,7 @@ def main(argv=None) -> int:
     parser.add_argument("--lerobot", action="store_true", help="also time LeRobot's ACTPolicy (torch) here")
     parser.add_argument("--lerobot-only", action="store_true",
                         help="time only LeRobot's ACTPolicy (no jax import; for an environment without jaxact)")
+    parser.add_argument("--lerobot-python", help="the Python that has torch + lerobot (default: this one)")
     parser.add_argument("--in-process", action="store_true",
                         help="run the jaxact dtypes in this process (their peak memory then accumulates)")
     parser.add_argument("--child-dtype", help=argparse.SUPPRESS)  # one jaxact dtype in a fresh process
@@ -255,13 +261,50 @@ def main(argv=None) -> int:
         if args.image_size == (480, 640):
             args.image_size = (48, 64)
         args.batch, args.steps, args.warmup, args.predict_calls = 2, 2, 1, 3
-    if args.lerobot_only:
-        out = {"benchmark": "act_train_step", "tiny_smoke_check": bool(args.tiny), "timed_steps": args.steps,
-               "config": {"image_size": list(args.image_size), "batch": args.batch, "cameras": len(CAMERA_KEYS)},
-               "lerobot": {"tf32_on": bench_lerobot(args, tf32=True), "tf32_off": bench_lerobot(args, tf32=False)}}
-        print(json.dumps(out))
+    if args.lerobot_only:  # a child (or a torch-only environment): no jax import
+        print(json.dumps({"tf32_on": bench_lerobot(args, tf32=True), "tf32_off": bench_lerobot(args, tf32=False)}))
         return 0
+    if args.child_dtype:
+        print(json.dumps(bench_jaxact_child(args, args.child_dtype)))
+        return 0
+    passthrough = [a for a in raw_argv if a not in ("--lerobot", "--in-process")]
+    if args.in_process:
+        results = {dtype: bench_jaxact_child(args, dtype) for dtype in args.dtypes}
+    else:
+        results = {dtype: run_child(sys.executable, passthrough + ["--child-dtype", dtype], f"jaxact {dtype}")
+                   for dtype in args.dtypes}
+    shared = ("device", "platform", "jax", "config")
+    first = next(iter(results.values()))
+    out = {
+        "benchmark": "act_train_step",
+        "tiny_smoke_check": bool(args.tiny),
+        **{key: first[key] for key in shared},
+        "devices": args.devices,
+        "timed_steps": args.steps,
+        "jaxact": {dtype: {k: v for k, v in r.items() if k not in shared} for dtype, r in results.items()},
+    }
+    if args.lerobot:
+        out["lerobot"] = run_child(args.lerobot_python or sys.executable, passthrough + ["--lerobot-only"], "LeRobot")
+        if out["lerobot"]["tf32_on"]["params"] != out["config"]["params"]:
+            raise SystemExit(f"LeRobot's model has {out['lerobot']['tf32_on']['params']} parameters, jaxact's "
+                             f"{out['config']['params']}: not the same model")
+        for mode in ("tf32_on", "tf32_off"):
+            base = out["lerobot"][mode]["train_steps_per_s"]
+            out[f"speedup_vs_lerobot_{mode}"] = {d: r["train_steps_per_s"] / base for d, r in out["jaxact"].items()}
+    print(json.dumps(out))
+    return 0
 
+
+def run_child(python: str, argv: list[str], what: str) -> dict:
+    """Run this script in a fresh process; its last stdout line is its JSON result."""
+    child = subprocess.run([python, str(Path(__file__).resolve()), *argv], capture_output=True, text=True)
+    lines = [line for line in child.stdout.splitlines() if line.startswith("{")]
+    if child.returncode != 0 or not lines:
+        raise SystemExit(f"{what} benchmark failed (exit {child.returncode}):\n{child.stderr[-4000:]}")
+    return json.loads(lines[-1])
+
+
+def bench_jaxact_child(args, dtype: str) -> dict:
     import jax
 
     from jaxact.models import act
@@ -271,43 +314,11 @@ def main(argv=None) -> int:
     norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
                                      "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
     device = jax.local_devices()[0]
-    out = {
-        "benchmark": "act_train_step",
-        "tiny_smoke_check": bool(args.tiny),
-        "device": device.device_kind,
-        "platform": device.platform,
-        "devices": args.devices,
-        "jax": jax.__version__,
-        "config": {"dim_model": config.dim_model, "chunk_size": config.chunk_size, "cameras": len(config.image_keys),
-                   "image_size": list(args.image_size), "batch_per_device": args.batch,
-                   "params": act.count_params(config)},
-        "timed_steps": args.steps,
-        "jaxact": {},
-    }
-    if args.child_dtype:
-        print(json.dumps(bench_jaxact(args, config, args.child_dtype, norm_stats)))
-        return 0
-    for dtype in args.dtypes:
-        if args.in_process:
-            out["jaxact"][dtype] = bench_jaxact(args, config, dtype, norm_stats)
-            continue
-        # A fresh process per dtype: its own compile cache and a peak-memory counter that starts at zero.
-        child_argv = [a for a in raw_argv if a not in ("--lerobot",)] + ["--child-dtype", dtype]
-        child = subprocess.run([sys.executable, str(Path(__file__).resolve()), *child_argv], capture_output=True,
-                               text=True)
-        lines = [line for line in child.stdout.splitlines() if line.startswith("{")]
-        if child.returncode != 0 or not lines:
-            raise SystemExit(f"jaxact {dtype} benchmark failed (exit {child.returncode}):\n{child.stderr[-4000:]}")
-        out["jaxact"][dtype] = json.loads(lines[-1])
-    if args.lerobot:
-        out["lerobot"] = {"tf32_on": bench_lerobot(args, tf32=True), "tf32_off": bench_lerobot(args, tf32=False)}
-        if out["lerobot"]["tf32_on"]["params"] != out["config"]["params"]:
-            raise SystemExit(f"LeRobot's model has {out['lerobot']['tf32_on']['params']} parameters, jaxact's "
-                             f"{out['config']['params']}: not the same model")
-        base = out["lerobot"]["tf32_on"]["train_steps_per_s"]
-        out["speedup_vs_lerobot_tf32_on"] = {d: r["train_steps_per_s"] / base for d, r in out["jaxact"].items()}
-    print(json.dumps(out))
-    return 0
+    result = bench_jaxact(args, config, dtype, norm_stats)
+    result.update(device=device.device_kind, platform=device.platform, jax=jax.__version__, config={
+        "dim_model": config.dim_model, "chunk_size": config.chunk_size, "cameras": len(config.image_keys),
+        "image_size": list(args.image_size), "batch_per_device": args.batch, "params": act.count_params(config)})
+    return result
 
 
 if __name__ == "__main__":
