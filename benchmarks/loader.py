@@ -1,20 +1,29 @@
 """Loader speed: PyAV's raw decode rate vs the loader's first pass, and cached batches/s, in one run.
 
     python benchmarks/loader.py                      # small synthetic study-layout dataset (about 1-2 min, 2 cores)
+    python benchmarks/loader.py --gpu-host           # 24 episodes x 337 frames, native size first, all cores
     python benchmarks/loader.py --study              # 50 episodes x 337 frames, as in the study
-    python benchmarks/loader.py --root DATASET_DIR   # an existing LeRobot dataset
+    python benchmarks/loader.py --root DATASET_DIR   # an existing LeRobot dataset (``--keep DIR`` keeps a generated one)
 
 The dataset (generated unless ``--root``) has the study's layout: two cameras at 480x640 (AV1, as LeRobot
-records), 10 fps, 6-D state and action. Measured, all in this process:
+records), 10 fps, 6-D state and action. Measured, all in this process, with the same files:
 
-- raw: every mp4 of the dataset decoded start to end with plain ``container.decode`` and
-  ``frame.to_ndarray(format="rgb24")`` (the stream threaded as the reader threads it), the files spread over the
-  same number of threads as the loader's decode workers, and in a single thread;
+- raw (the reference): every mp4 decoded start to end, sequentially, with plain ``container.decode`` and
+  ``frame.to_ndarray(format="rgb24")``, PyAV's and FFmpeg's default threading (as LeRobot decodes; libdav1d runs
+  about 1.5 threads per core inside each decoder), one Python thread per file (a camera's episodes share one file,
+  so at most as many threads as files);
+- raw, loader's threading: the same, but each decoder and its swscale with the thread count the loader gives its
+  decoders (``max(1, CPUs // decode workers)``, 1 when the workers fill the cores): the "same threads" reference;
+- raw, 1 Python thread: the default-threaded decode of the files one after another;
 - first pass: ``Loader`` construction until every frame of every camera is in its cache (one sequential decode
-  per episode and camera, resized while decoding), at ``--image-size`` and at native size;
-- cached: batches/s of batch 8, action horizon 100, both cameras, iterating (with prefetch) from the full cache.
+  per episode and camera, resized while decoding, parallel over (episode, camera) on the decode workers: the loader
+  default), at native size and at ``--image-size``;
+- cached: batches/s of batch 8, action horizon 100, both cameras, iterating (with prefetch) from the full cache;
+- norm_stats: seconds for ``loader.norm_stats`` (train-only state/action/image stats), after the first pass.
 
-Prints one JSON line with every figure, the thread counts, wall times, the dataset size and the ratios.
+Ratios: first pass / raw, by wall clock (what a user waits for) and per CPU-second (frames per CPU-second of this
+process, every thread counted: the work per frame, which holds on a shared, loaded machine where wall-clock
+shares depend on how many threads each side runs). Prints progress on stderr and ONE JSON line on stdout.
 """
 
 from __future__ import annotations
@@ -98,21 +107,24 @@ def make_dataset(root: Path, num_episodes: int, frames_per_episode: int, hw: tup
 # ------------------------------------------------------------------------------------------ raw PyAV decode
 
 
-def _decode_file(path: Path) -> int:
+def _decode_file(path: Path, decoder_threads: int | None) -> int:
     container = av.open(str(path))
     try:
         stream = container.streams.video[0]
-        stream.thread_type = "AUTO"  # as jaxact.data.video opens streams
+        options = {}
+        if decoder_threads is not None:  # else PyAV's defaults, as LeRobot and jaxact's random access open streams
+            stream.thread_count = decoder_threads
+            options["threads"] = decoder_threads
         count = 0
         for frame in container.decode(stream):
-            frame.to_ndarray(format="rgb24")
+            frame.to_ndarray(format="rgb24", **options)
             count += 1
         return count
     finally:
         container.close()
 
 
-def raw_decode(paths: list[Path], num_threads: int) -> dict:
+def raw_decode(paths: list[Path], num_threads: int, decoder_threads: int | None = None) -> dict:
     """Decode every file once, files spread over num_threads threads; frames/s over the wall time."""
     pending = list(paths)
     lock = threading.Lock()
@@ -126,7 +138,7 @@ def raw_decode(paths: list[Path], num_threads: int) -> dict:
                     return
                 path = pending.pop(0)
             try:
-                counts.append(_decode_file(path))
+                counts.append(_decode_file(path, decoder_threads))
             except BaseException as error:  # re-raised below
                 errors.append(error)
                 return
@@ -142,7 +154,7 @@ def raw_decode(paths: list[Path], num_threads: int) -> dict:
         raise errors[0]
     frames = sum(counts)
     return {"frames": frames, "wall_s": wall_s, "fps": frames / wall_s, "cpu_s": cpu_s,
-            "frames_per_cpu_s": frames / cpu_s, "threads": len(threads)}
+            "frames_per_cpu_s": frames / cpu_s, "threads": len(threads), "decoder_threads": decoder_threads}
 
 
 # ------------------------------------------------------------------------------------------ loader
@@ -155,7 +167,8 @@ def first_pass(ds, config: LoaderConfig) -> tuple[Loader, dict]:
     wall_s, cpu_s = time.perf_counter() - start, time.process_time() - cpu_start
     frames = loader.num_cached_frames
     return loader, {"frames": frames, "wall_s": wall_s, "fps": frames / wall_s, "cpu_s": cpu_s,
-                    "frames_per_cpu_s": frames / cpu_s, "cache_mb": loader.cache_mb}
+                    "frames_per_cpu_s": frames / cpu_s, "cache_mb": loader.cache_mb,
+                    "decoder_threads": loader._decoder_threads}
 
 
 def cached_batches(loader: Loader, num_batches: int) -> dict:
@@ -178,33 +191,46 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def _log(message: str, start: float) -> None:
+    print(f"[loader bench {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--root", type=Path, help="an existing LeRobot dataset (default: generate one)")
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--frames-per-episode", type=int, default=100)
     parser.add_argument("--study", action="store_true", help="50 episodes x 337 frames, as in the study")
+    parser.add_argument("--gpu-host", action="store_true",
+                        help="preset for a many-core host: 24 episodes x 337 frames, native size first, one repeat, "
+                             "1000 cached batches (about 15 GB of cache at 2x480x640)")
     parser.add_argument("--image-size", type=parse_size, default=(224, 224))
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--action-horizon", type=int, default=100)
     parser.add_argument("--batches", type=int, default=300, help="cached batches timed per image size")
     parser.add_argument("--decode-workers", type=int, default=available_cpus())
-    parser.add_argument("--batch-workers", type=int, default=2)
-    parser.add_argument("--prefetch", type=int, default=4)
+    parser.add_argument("--batch-workers", type=int, default=LoaderConfig.num_batch_workers)
+    parser.add_argument("--prefetch", type=int, default=LoaderConfig.prefetch)
     parser.add_argument("--cache-dir", help="memory-mapped cache files here instead of RAM")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the decode passes (best)")
     parser.add_argument("--no-stats", action="store_true", help="skip timing loader.norm_stats")
     parser.add_argument("--skip-native", action="store_true", help="skip the native-size loader passes")
+    parser.add_argument("--skip-resized", action="store_true", help="skip the --image-size loader passes")
     parser.add_argument("--keep", type=Path, help="keep the generated dataset in this folder")
     args = parser.parse_args(argv)
     if args.study:
         args.episodes, args.frames_per_episode = STUDY_EPISODES, STUDY_FRAMES_PER_EPISODE
+    if args.gpu_host:
+        args.episodes, args.frames_per_episode = 24, STUDY_FRAMES_PER_EPISODE
+        args.repeats, args.batches = 1, 1000
+    clock = time.perf_counter()
 
     scratch = None
     generate_s = None
     if args.root is None:
         root = args.keep if args.keep is not None else Path(tempfile.mkdtemp(prefix="jaxact-loader-bench-")) / "ds"
         scratch = None if args.keep is not None else root.parent
+        _log(f"writing {args.episodes} episodes x {args.frames_per_episode} frames x 2 cameras 480x640 to {root}", clock)
         start = time.perf_counter()
         make_dataset(root, args.episodes, args.frames_per_episode, STUDY_HW)
         generate_s = time.perf_counter() - start
@@ -215,6 +241,7 @@ def main(argv=None) -> dict:
         videos = sorted((Path(root) / "videos").rglob("*.mp4"))
         if not videos:
             raise SystemExit(f"{root}: no mp4 files under videos/ (the benchmark measures video decoding)")
+
         def best(runs: list[dict]) -> dict:
             top = max(runs, key=lambda run: run["fps"])
             return {**top, **{f"all_{key}": [round(run[key], 2) for run in runs]
@@ -227,31 +254,42 @@ def main(argv=None) -> dict:
                 num_decode_workers=args.decode_workers, cache_budget_mb=1e9, cache_dir=args.cache_dir,
             )
 
-        sizes = [("resized", args.image_size)] + ([] if args.skip_native else [("native", None)])
-        raw_runs, raw_1_runs = [], []
+        # The loader's per-decoder threads (jaxact.data.loader: max(1, CPUs // decode workers)).
+        num_jobs = ds.num_episodes * len(ds.camera_keys)
+        loader_decoder_threads = max(1, available_cpus() // min(args.decode_workers, num_jobs))
+        sizes = ([] if args.skip_native else [("native", None)]) + ([] if args.skip_resized else [("resized", args.image_size)])
+        raw_runs, raw_same_runs, raw_1_runs = [], [], []
         first_runs = {name: [] for name, _ in sizes}
         cached, stats_s = {}, {}
         # Interleaved repeats (best of each): on a shared machine the load changes between measurements.
         for repeat in range(args.repeats):
+            _log(f"repeat {repeat + 1}/{args.repeats}: raw decode of {len(videos)} files", clock)
             raw_runs.append(raw_decode(videos, args.decode_workers))
-            if repeat == 0 or args.decode_workers == 1:
+            raw_same_runs.append(raw_decode(videos, args.decode_workers, loader_decoder_threads))
+            if repeat == 0:
                 raw_1_runs.append(raw_decode(videos, 1))
             for name, size in sizes:
+                _log(f"repeat {repeat + 1}/{args.repeats}: loader first pass, {name}", clock)
                 loader, first = first_pass(ds, config(size))
                 with loader:
                     first_runs[name].append(first)
                     if repeat == args.repeats - 1:
+                        _log(f"cached batches, {name}", clock)
                         cached[name] = cached_batches(loader, args.batches)
-                        if name == "resized" and not args.no_stats:
+                        if not args.no_stats:
                             start = time.perf_counter()
                             loader.norm_stats
                             stats_s[name] = time.perf_counter() - start
-        raw, raw_1 = best(raw_runs), best(raw_1_runs)
+        raw, raw_same, raw_1 = best(raw_runs), best(raw_same_runs), best(raw_1_runs)
         results = {
             name: {"image_size": list(size) if size else None, "first_pass": best(first_runs[name]),
                    "cached": cached[name], **({"norm_stats_s": stats_s[name]} if name in stats_s else {})}
             for name, size in sizes
         }
+
+        def per_cpu_ratio(name, reference_runs):
+            return float(np.median([f["frames_per_cpu_s"] / r["frames_per_cpu_s"]
+                                    for f, r in zip(first_runs[name], reference_runs)]))
 
         report = {
             "benchmark": "loader",
@@ -260,35 +298,42 @@ def main(argv=None) -> dict:
                 "episodes": int(ds.num_episodes), "frames": int(ds.num_frames), "cameras": list(ds.camera_keys),
                 "fps": ds.fps, "video_files": len(videos),
                 "video_mb": round(sum(p.stat().st_size for p in videos) / 2**20, 2),
+                "codec": probe_codec(videos[0]),
             },
-            "host": {"cpu_count": os.cpu_count(), "cpus_available": available_cpus(), "python": platform.python_version(), "pyav": av.__version__,
-                     "numpy": np.__version__},
-            # raw_decode_threads: one file per thread, so at most the number of files; every stream (raw and the
-            # reader's) is opened with thread_type="AUTO", so FFmpeg adds its own threads under each.
-            "threads": {"decode_workers": args.decode_workers, "batch_workers": args.batch_workers,
-                        "prefetch": args.prefetch, "raw_decode_threads": raw["threads"],
-                        "stream_thread_type": "AUTO"},
+            "host": {"cpu_count": os.cpu_count(), "cpus_available": available_cpus(),
+                     "python": platform.python_version(), "pyav": av.__version__, "numpy": np.__version__,
+                     "load_average_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None},
+            # raw: one Python thread per file (at most the number of files), FFmpeg's default threads under each;
+            # raw_same_threads: decoders as the loader runs them. The loader runs decode_workers Python threads,
+            # one (episode, camera) at a time each, with loader_decoder_threads FFmpeg threads per decoder.
+            "threads": {"decode_workers": args.decode_workers, "loader_decoder_threads": loader_decoder_threads,
+                        "batch_workers": args.batch_workers, "prefetch": args.prefetch,
+                        "raw_decode_threads": raw["threads"], "raw_decoder_threads": "FFmpeg default"},
             "batch_size": args.batch_size, "action_horizon": args.action_horizon,
-            "raw_decode": raw, "raw_decode_1_thread": raw_1,
+            "raw_decode": raw, "raw_decode_same_threads": raw_same, "raw_decode_1_thread": raw_1,
             **results,
-            # Wall-clock ratios (best run of each) swing with the machine's load; per-CPU-second ratios (medians
-            # over the interleaved repeats) compare the work per frame and hold under load.
+            # Wall-clock ratios use the best run of each; per-CPU-second ratios are medians over the interleaved
+            # repeats (they compare the work per frame and hold under load).
             "ratios": {
                 **{f"{name}_first_pass_over_raw_wall": results[name]["first_pass"]["fps"] / raw["fps"]
                    for name in results},
-                **{f"{name}_first_pass_over_raw_per_cpu_s": float(np.median(
-                    [f["frames_per_cpu_s"] / r["frames_per_cpu_s"] for f, r in zip(first_runs[name], raw_runs)]))
+                **{f"{name}_first_pass_over_raw_per_cpu_s": per_cpu_ratio(name, raw_runs) for name in results},
+                **{f"{name}_first_pass_over_raw_same_threads_wall":
+                   results[name]["first_pass"]["fps"] / raw_same["fps"] for name in results},
+                **{f"{name}_first_pass_over_raw_same_threads_per_cpu_s": per_cpu_ratio(name, raw_same_runs)
                    for name in results},
             },
             "goals": {
                 "first_pass_over_raw_min": 0.8,
                 "cached_batches_per_s_min": {"224x224_on_2_cores": 200, "480x640_on_16_cores": 150},
             },
+            "total_s": time.perf_counter() - clock,
         }
         for name in results:
             first, cached_run = results[name]["first_pass"], results[name]["cached"]
             print(
-                f"{name:8s} raw {raw['fps']:7.1f} fps ({raw['frames_per_cpu_s']:6.1f}/cpu-s) | first pass "
+                f"{name:8s} raw {raw['fps']:7.1f} fps ({raw['frames_per_cpu_s']:6.1f}/cpu-s) | same threads "
+                f"{raw_same['fps']:7.1f} fps ({raw_same['frames_per_cpu_s']:6.1f}/cpu-s) | first pass "
                 f"{first['fps']:7.1f} fps ({first['frames_per_cpu_s']:6.1f}/cpu-s) | cached "
                 f"{cached_run['batches_per_s']:7.1f} batches/s of {args.batch_size} at "
                 f"{cached_run['image_shapes'][ds.camera_keys[0]][1:3]}",
@@ -299,6 +344,11 @@ def main(argv=None) -> dict:
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+def probe_codec(path: Path) -> str:
+    with av.open(str(path)) as container:
+        return container.streams.video[0].codec_context.name
 
 
 if __name__ == "__main__":

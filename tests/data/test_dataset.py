@@ -270,6 +270,40 @@ def test_golden_episode_frames_equal_lerobot(name):
 
 
 @pytest.mark.parametrize("name", GOLDEN)
+def test_golden_frames_decoded_into_an_array_equal_lerobot(name):
+    """The loader's cache fill (one decoder thread, each frame converted straight into its row) gives lerobot's
+    frames too, for video and image features."""
+    root, golden, _ = _golden(name)
+    with open_dataset(root) as ds:
+        for key in ds.camera_keys:
+            height, width = golden[key].shape[1:3]
+            out = np.full((ds.num_frames, height, width, 3), 7, np.uint8)
+            for episode, start, length in zip(ds.episode_indices, np.cumsum([0, *ds.episode_lengths[:-1]]),
+                                              ds.episode_lengths):
+                rows = out[start:start + length]
+                assert ds.decode_episode_frames(episode, key, rows, threads=1) == length
+            np.testing.assert_array_equal(out, golden[key], err_msg=f"{name} {key}")
+
+
+def test_decode_episode_frames_resizes_stops_and_checks_the_array(video_dataset):
+    ds = video_dataset
+    out = np.zeros((LENGTHS[1], 12, 16, 3), np.uint8)
+    assert ds.decode_episode_frames(1, TOP, out, size=(12, 16)) == LENGTHS[1]
+    np.testing.assert_array_equal(out, np.stack(list(ds.iter_episode_frames(1, TOP, size=(12, 16)))))
+    asked = []
+    def stop_after_two():
+        asked.append(1)
+        return len(asked) > 2
+    out[:] = 0
+    assert ds.decode_episode_frames(1, TOP, out, size=(12, 16), stop=stop_after_two) == 2
+    assert out[2:].max() == 0 and [nearest_code(f) for f in out[:2]] == [(1, 0), (1, 1)]
+    with pytest.raises(jaxact.data.DatasetError, match="episode 1, frame 0 decodes to 12x16 .* expected 10x16"):
+        ds.decode_episode_frames(1, TOP, np.zeros((LENGTHS[1], 10, 16, 3), np.uint8), size=(12, 16))
+    with pytest.raises(ValueError, match=f"out must be uint8 \\({LENGTHS[1]}, h, w, 3\\)"):
+        ds.decode_episode_frames(1, TOP, np.zeros((LENGTHS[1] + 1, HEIGHT, WIDTH, 3), np.uint8))
+
+
+@pytest.mark.parametrize("name", GOLDEN)
 def test_golden_metadata_and_stats_equal_lerobot(name):
     root, _, meta = _golden(name)
     with open_dataset(root) as ds:
