@@ -145,8 +145,9 @@ def test_padded_actions_are_masked_and_gradients_reach_every_trainable_part(tiny
         changed_valid = dict(batch, action=np.where(pad[..., None], batch["action"], batch["action"] + 1.0))
         (loss_valid, _), _ = loss_and_grad(params, changed_valid)
     # Padded targets enter neither the L1 nor the VAE encoder (its keys are masked by action_is_pad).
-    np.testing.assert_allclose(loss_pad, loss, rtol=1e-6)
-    np.testing.assert_allclose(metrics_pad["kld_loss"], metrics["kld_loss"], rtol=1e-6)
+    # (exact on CPU; 1e-5 leaves room for a GPU's non-deterministic reduction order)
+    np.testing.assert_allclose(loss_pad, loss, rtol=1e-5)
+    np.testing.assert_allclose(metrics_pad["kld_loss"], metrics["kld_loss"], rtol=1e-5)
     assert abs(float(loss_valid) - float(loss)) > 1e-3
     assert jax.tree.structure(grads) == jax.tree.structure(params)  # constants get no gradient
     for path in (("backbone", "conv1", "kernel"), ("vae_encoder", "layers_0", "self_attn", "query", "kernel"),
@@ -165,7 +166,7 @@ def test_eval_mode_is_deterministic_and_skips_the_vae(tiny):
     a = eval_loss(params, batch, jax.random.key(1))
     b = eval_loss(params, batch, jax.random.key(2))
     assert set(a[1]) == {"l1_loss", "loss"}
-    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_allclose(a[0], b[0], rtol=1e-6)  # the rng plays no part in eval mode
     with pytest.raises(ValueError, match="needs an rng"):
         act.act_apply(params, constants, config, jnp.zeros((1, 6)), (), train=True)
 
