@@ -1,6 +1,7 @@
 """The SO-101 scene and the MJX env: kinematics, units, collision filter, conditions, pure reset/step, flags,
 and the rendered top image."""
 
+import functools
 import math
 
 import jax
@@ -98,10 +99,15 @@ def _inside(r, az, r_range, az_range):
     return (r >= r_range[0] - 1e-6) & (r <= r_range[1] + 1e-6) & (az >= az_range[0] - 1e-6) & (az <= az_range[1] + 1e-6)
 
 
-def _scenes(condition, n=64, seed=0):
+@functools.lru_cache(maxsize=None)
+def _scene_sampler(condition):
     env = PickPlaceEnv(EnvConfig(render=False, condition=condition))
-    keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    cube, fields = jax.jit(jax.vmap(env.sample_scene))(keys)
+    return env, jax.jit(jax.vmap(env.sample_scene))
+
+
+def _scenes(condition, n=64, seed=0):
+    env, sample = _scene_sampler(condition)
+    cube, fields = sample(jax.random.split(jax.random.PRNGKey(seed), n))
     return env, np.asarray(cube), jax.tree_util.tree_map(np.asarray, fields)
 
 

@@ -1,0 +1,320 @@
+"""Batched evaluation of any jaxact policy in the SO-101 sim: one jitted ``lax.scan`` over time, ``vmap`` over worlds.
+
+    result = evaluate(policy, condition="in_distribution", num_episodes=100, seed=0, batch_size=50)
+    result["full"]["rate"], result["full"]["ci95"]          # success rate and Wilson 95% interval
+    result["episodes"]                                     # per-episode table (list of dicts)
+    result["summary"]                                      # JSON-able summary
+
+A policy is anything with ``initial_state(batch_size)`` and a pure ``step(params, state, obs) -> (action,
+state)`` over batched observations (``jaxact.models.policy.Policy``, ``ScriptedExpert``, ``RandomPolicy``). The policy's inference runs inside the same jitted loop as the physics and the renderer
+(ACT's queue or temporal ensembling, BC's EMA are part of its state). Policies see the dataset's keys only;
+the simulator's ``privileged.*`` truth goes only to a policy with ``uses_privileged_obs = True``.
+
+Episode ``i`` of a seed always starts from ``fold_in(PRNGKey(seed), i)``, whatever the batch size, so results
+are reproducible and batches can be resized. Subtasks: ``pick`` (the cube was lifted), ``place`` (it was in the
+bowl after a pick), ``full`` (placed and the arm returned home with the cube still in the bowl) — the latched
+flags of ``jaxact.sim.env``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxact.features import CAMERA_TOP, CAMERA_WRIST, OBS_STATE
+from jaxact.sim import so101
+from jaxact.sim.env import BOWL_POS, CUBE_POS, EnvConfig, PickPlaceEnv, policy_observation
+
+SUBTASKS = ("pick", "place", "full")
+WILSON_Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, trials: int, z: float = WILSON_Z95) -> tuple[float, float]:
+    """Wilson score interval (lo, hi) of a binomial proportion; (0, 1) for zero trials."""
+    if trials < 0 or not 0 <= successes <= trials:
+        raise ValueError(f"wilson_interval: expected 0 <= successes <= trials, got {successes}/{trials}")
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denom = 1.0 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# ------------------------------------------------------------------------------------------ baseline policies
+@dataclasses.dataclass(frozen=True)
+class RandomPolicy:
+    """Goals = the first observed pose + ``amplitude`` x uniform noise over each joint's range, redrawn every step.
+
+    ``params = {"amplitude": a}`` (a runtime value): a = 1 flails over the whole range, a = 0 holds still
+    (``HOLD_PARAMS``). Both are 0% baselines; one compiled rollout serves every amplitude.
+    """
+
+    seed: int = 0
+    uses_privileged_obs = False
+
+    @property
+    def params(self):
+        return {"amplitude": np.float32(1.0)}
+
+    def initial_state(self, batch_size: int):
+        return {"key": jax.random.split(jax.random.PRNGKey(self.seed), batch_size),
+                "start": jnp.zeros((batch_size, so101.NUM_JOINTS), jnp.float32), "started": jnp.zeros((), bool)}
+
+    def step(self, params, state, obs):
+        start = jnp.where(state["started"], state["start"], obs[OBS_STATE].astype(jnp.float32))
+        keys = jax.vmap(jax.random.split)(state["key"])
+        noise = jax.vmap(lambda k: jax.random.uniform(k, (so101.NUM_JOINTS,), minval=-1.0, maxval=1.0))(keys[:, 1])
+        span = jnp.asarray(so101.JOINT_UPPER_LEROBOT - so101.JOINT_LOWER_LEROBOT)
+        action = jnp.clip(start + params["amplitude"] * noise * span, so101.JOINT_LOWER_LEROBOT,
+                          so101.JOINT_UPPER_LEROBOT)
+        return action, {"key": keys[:, 0], "start": start, "started": jnp.ones((), bool)}
+
+
+HOLD_PARAMS = {"amplitude": np.float32(0.0)}
+
+
+# ------------------------------------------------------------------------------------------------- result
+@dataclasses.dataclass
+class EvalResult:
+    """Rates with Wilson 95% intervals per subtask, the per-episode table, the summary and written files."""
+
+    pick: dict[str, Any]
+    place: dict[str, Any]
+    full: dict[str, Any]
+    episodes: list[dict[str, Any]]
+    summary: dict[str, Any]
+    video_paths: list[str] = dataclasses.field(default_factory=list)
+    files: dict[str, str] = dataclasses.field(default_factory=dict)
+    frames: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # key -> (V, T+1, H, W, 3) uint8
+
+    def __getitem__(self, key: str):
+        if key not in ("pick", "place", "full", "episodes", "summary", "video_paths", "files"):
+            raise KeyError(f"EvalResult has no {key!r}; use 'pick', 'place', 'full', 'episodes' or 'summary'")
+        return getattr(self, key)
+
+    def table(self) -> str:
+        """The per-episode table as aligned text (one row per episode)."""
+        columns = ("episode_index", "pick", "place", "full", "pick_step", "place_step", "home_step",
+                   "cube_x_m", "cube_y_m", "bowl_x_m", "bowl_y_m")
+        lines = [" ".join(f"{c:>13}" for c in columns)]
+        for row in self.episodes:
+            lines.append(" ".join(f"{_fmt(row[c]):>13}" for c in columns))
+        return "\n".join(lines)
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4f}"
+    return "-" if value is None else str(value)
+
+
+# --------------------------------------------------------------------------------------------- evaluation
+@functools.lru_cache(maxsize=8)
+def compiled_rollout(config: EnvConfig, policy, batch_size: int, num_steps: int, num_video_worlds: int = 0):
+    """The jitted rollout of one batch, cached per (config, policy, sizes) so repeated calls compile once.
+
+    ``(params, episode_keys (B, 2)) -> trace`` with (numpy after ``device_get``): ``picked``/``placed``/
+    ``returned_home`` (T, B) bool per step (latched); ``cube_start``/``bowl_pos`` (B, 3); ``state`` (T+1, B, 6)
+    and ``action`` (T, B, 6) in LeRobot units (state[t] is the observation action[t] answered); and, for the
+    first ``num_video_worlds`` worlds, ``frames`` {camera key: (T+1, V, H, W, 3) uint8}.
+    """
+    env = PickPlaceEnv(config)
+    privileged = bool(getattr(policy, "uses_privileged_obs", False))
+    camera_keys = [k for k in (CAMERA_TOP, CAMERA_WRIST) if config.render] if num_video_worlds else []
+
+    def visible(obs):
+        return obs if privileged else policy_observation(obs)
+
+    def record(state):
+        return {"state": state.obs[OBS_STATE], **{k: state.obs[k][:num_video_worlds] for k in camera_keys}}
+
+    def rollout(params, keys):
+        state = jax.vmap(env.reset)(keys)
+        policy_state = policy.initial_state(batch_size)
+        cube_start, bowl = state.obs[CUBE_POS], state.obs[BOWL_POS]
+
+        def body(carry, _):
+            state, policy_state = carry
+            action, policy_state = policy.step(params, policy_state, visible(state.obs))
+            seen = record(state)
+            state = jax.vmap(env.step)(state, action)
+            out = {"picked": state.picked, "placed": state.placed, "returned_home": state.returned_home,
+                   "action": action, "seen": seen}
+            return (state, policy_state), out
+
+        (state, _), trace = jax.lax.scan(body, (state, policy_state), None, length=num_steps)
+        last = record(state)
+        seen = {k: jnp.concatenate([trace["seen"][k], last[k][None]]) for k in last}
+        return {"picked": trace["picked"], "placed": trace["placed"], "returned_home": trace["returned_home"],
+                "action": trace["action"], "state": seen.pop("state"), "frames": seen,
+                "cube_start": cube_start, "bowl_pos": bowl}
+
+    return jax.jit(rollout)
+
+
+def episode_keys(seed: int, episode_indices: np.ndarray) -> jax.Array:
+    """Reset keys (N, 2) of the given episodes: ``fold_in(PRNGKey(seed), episode_index)``."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(episode_indices, jnp.uint32))
+
+
+def _first_step(flags: np.ndarray) -> int | None:
+    hits = np.flatnonzero(flags)
+    return int(hits[0]) + 1 if hits.size else None  # control steps taken when the flag first fired
+
+
+def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50, seed: int = 0,
+             batch_size: int | None = None, *, params: Any = None, env_config: EnvConfig | None = None,
+             num_steps: int | None = None, out_dir: str | os.PathLike | None = None, num_videos: int = 2,
+             verbose: bool = False) -> EvalResult:
+    """Roll ``policy`` out for ``num_episodes`` episodes of ``condition``; return rates, CIs and the table.
+
+    params: the policy's variables (default ``policy.params``). env_config: camera sizes, rendering, control
+    rate (its condition is replaced by ``condition``); learned policies need ``render=True`` and the image size
+    they were trained on. num_steps: control steps per episode (default ``env_config.episode_steps``).
+    num_videos: episodes (the first ones) whose camera frames are kept in ``result.frames`` and, with
+    ``out_dir``, written as mp4s (top and wrist side by side, PyAV/libx264). out_dir: if given, also writes
+    ``summary.json`` and ``episodes.csv``.
+    """
+    if not isinstance(num_episodes, int) or num_episodes < 1:
+        raise ValueError(f"evaluate: num_episodes must be an int >= 1, got {num_episodes!r}")
+    for name in ("initial_state", "step"):
+        if not callable(getattr(policy, name, None)):
+            raise TypeError(f"evaluate: policy {type(policy).__name__} has no {name}(); expected the jaxact "
+                            f"policy interface initial_state(batch_size), step(params, state, obs)")
+    config = dataclasses.replace(env_config or EnvConfig(), condition=condition)
+    batch_size = min(num_episodes, 64) if batch_size is None else int(batch_size)
+    if batch_size < 1:
+        raise ValueError(f"evaluate: batch_size must be >= 1, got {batch_size}")
+    num_steps = config.episode_steps if num_steps is None else int(num_steps)
+    if num_steps < 1:
+        raise ValueError(f"evaluate: num_steps must be >= 1, got {num_steps}")
+    params = getattr(policy, "params", None) if params is None else params
+    policy_hz = getattr(policy, "control_hz", None)
+    if policy_hz is not None and float(policy_hz) != float(config.control_hz):
+        raise ValueError(f"evaluate: policy.control_hz={policy_hz} differs from the env's control_hz="
+                         f"{config.control_hz}")
+    num_videos = max(0, min(int(num_videos), num_episodes, batch_size)) if config.render else 0
+
+    rollout = compiled_rollout(config, policy, batch_size, num_steps, num_videos)
+    num_batches = -(-num_episodes // batch_size)
+    indices = np.arange(num_batches * batch_size)  # the last batch is padded with extra episodes, discarded
+    keys = episode_keys(seed, indices)
+
+    rows: list[dict[str, Any]] = []
+    frames = None
+    batch_times_s = []
+    for b in range(num_batches):
+        start = time.perf_counter()
+        trace = jax.device_get(rollout(params, keys[b * batch_size:(b + 1) * batch_size]))
+        batch_times_s.append(time.perf_counter() - start)
+        if b == 0 and num_videos:
+            frames = trace["frames"]
+        for j in range(batch_size):
+            episode_index = b * batch_size + j
+            if episode_index >= num_episodes:
+                break
+            picked, placed, home = (trace[k][:, j] for k in ("picked", "placed", "returned_home"))
+            rows.append({
+                "episode_index": episode_index, "condition": condition, "seed": seed,
+                "pick": bool(picked[-1]), "place": bool(placed[-1]), "full": bool(home[-1]),
+                "pick_step": _first_step(picked), "place_step": _first_step(placed), "home_step": _first_step(home),
+                "cube_x_m": float(trace["cube_start"][j, 0]), "cube_y_m": float(trace["cube_start"][j, 1]),
+                "bowl_x_m": float(trace["bowl_pos"][j, 0]), "bowl_y_m": float(trace["bowl_pos"][j, 1]),
+            })
+        if verbose:
+            done = rows[-1]["episode_index"] + 1
+            print(f"evaluate[{condition}]: {done}/{num_episodes} episodes, batch {batch_times_s[-1]:.1f} s, "
+                  f"full so far {sum(r['full'] for r in rows)}/{len(rows)}", flush=True)
+
+    rates = {}
+    for subtask in SUBTASKS:
+        successes = sum(r[subtask] for r in rows)
+        lo, hi = wilson_interval(successes, len(rows))
+        rates[subtask] = {"rate": successes / len(rows), "ci95": (lo, hi), "successes": successes,
+                          "episodes": len(rows)}
+    steady = batch_times_s[1:] or batch_times_s
+    env_steps_per_s = batch_size * num_steps / (sum(steady) / len(steady))
+    summary = {
+        "policy": type(policy).__name__, "condition": condition, "seed": seed, "num_episodes": num_episodes,
+        "batch_size": batch_size, "num_steps": num_steps, "control_hz": config.control_hz,
+        "substeps": config.substeps, "render": config.render, "image_sizes": config.image_sizes,
+        **{s: {"rate": rates[s]["rate"], "ci95": list(rates[s]["ci95"]), "successes": rates[s]["successes"]}
+           for s in SUBTASKS},
+        "wall_s": sum(batch_times_s), "first_batch_s": batch_times_s[0],
+        "env_steps_per_s": env_steps_per_s, "device": str(jax.devices()[0]),
+    }
+    result = EvalResult(pick=rates["pick"], place=rates["place"], full=rates["full"], episodes=rows,
+                        summary=summary,
+                        frames={k: np.moveaxis(v, 1, 0) for k, v in (frames or {}).items()})
+    if out_dir is not None:
+        _write_outputs(result, Path(out_dir), frames, config)
+    return result
+
+
+def _write_outputs(result: EvalResult, out_dir: Path, frames, config: EnvConfig) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary_path = out_dir / "summary.json"
+    tmp = summary_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result.summary, indent=2) + "\n")
+    os.replace(tmp, summary_path)
+    table_path = out_dir / "episodes.csv"
+    with open(table_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(result.episodes[0]))
+        writer.writeheader()
+        writer.writerows(result.episodes)
+    result.files.update({"summary": str(summary_path), "episodes": str(table_path)})
+    if frames:
+        keys = [k for k in (CAMERA_TOP, CAMERA_WRIST) if k in frames]
+        for v in range(next(iter(frames.values())).shape[1]):
+            row = result.episodes[v]
+            outcome = "full" if row["full"] else "place" if row["place"] else "pick" if row["pick"] else "fail"
+            path = out_dir / f"episode_{v:03d}_{outcome}.mp4"
+            write_side_by_side_mp4(path, [frames[k][:, v] for k in keys], fps=int(round(config.control_hz)))
+            result.video_paths.append(str(path))
+
+
+def write_side_by_side_mp4(path: str | os.PathLike, videos: list[np.ndarray], fps: int) -> None:
+    """Write cameras side by side as one H.264 mp4 with PyAV. ``videos``: list of (T, H_i, W_i, 3) uint8.
+
+    Frames of different heights are padded (black) to the tallest; the canvas is padded to even sizes
+    (yuv420p).
+    """
+    import av
+
+    if not videos:
+        raise ValueError("write_side_by_side_mp4: no camera frames given")
+    length = videos[0].shape[0]
+    if any(v.shape[0] != length or v.ndim != 4 or v.shape[-1] != 3 for v in videos):
+        raise ValueError(f"write_side_by_side_mp4: expected (T, H, W, 3) arrays of equal T, got "
+                         f"{[v.shape for v in videos]}")
+    height = max(v.shape[1] for v in videos)
+    padded = [np.pad(v, ((0, 0), (0, height - v.shape[1]), (0, 0), (0, 0))) for v in videos]
+    canvas = np.concatenate(padded, axis=2)
+    canvas = np.pad(canvas, ((0, 0), (0, canvas.shape[1] % 2), (0, canvas.shape[2] % 2), (0, 0)))
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.mp4")
+    with av.open(str(tmp), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fps, options={"crf": "23", "preset": "veryfast"})
+        stream.pix_fmt = "yuv420p"
+        stream.height, stream.width = int(canvas.shape[1]), int(canvas.shape[2])
+        for rgb in canvas:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb, np.uint8),
+                                                                   format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    os.replace(tmp, path)

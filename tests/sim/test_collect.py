@@ -1,0 +1,66 @@
+"""Scripted demonstrations written through DatasetWriter read back with open_dataset in the study's layout."""
+
+import numpy as np
+import pytest
+
+from jaxact.data import DatasetError, open_dataset
+from jaxact.features import ACTION, CAMERA_TOP, CAMERA_WRIST, OBS_STATE, SO101_MOTOR_FEATURE_NAMES
+from jaxact.sim import collect, so101
+from jaxact.sim.collect import DEFAULT_TASK
+from sim_cases import RENDERED, expert_rendered_run
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("collect") / "sim_pick_place"
+    summary = collect(2, root, condition="in_distribution", seed=0, batch_size=2, env_config=RENDERED,
+                      video_codec="h264")
+    assert summary["episodes"] == 2 and summary["attempts"] == 2 and summary["expert_successes"] == 2
+    return root
+
+
+def test_collected_dataset_reads_back_in_the_study_layout(dataset_root):
+    ds = open_dataset(dataset_root)
+    assert ds.version == "v3.0" and ds.fps == 10 and ds.robot_type == "so101_follower"
+    assert ds.num_episodes == 2 and list(ds.episode_lengths) == [RENDERED.episode_steps] * 2
+    assert set(ds.camera_keys) == {CAMERA_TOP, CAMERA_WRIST}
+    assert ds.features[OBS_STATE]["names"] == list(SO101_MOTOR_FEATURE_NAMES)
+    assert ds.features[ACTION]["shape"] == [6]
+    assert ds.features[CAMERA_TOP]["shape"] == [*RENDERED.top_size_hw, 3]
+    assert ds.features[CAMERA_WRIST]["shape"] == [*RENDERED.wrist_size_hw, 3]
+    assert ds.episode_task(0) == DEFAULT_TASK
+    item = ds.get(0, action_horizon=5)
+    assert item["task"] == DEFAULT_TASK and item[ACTION].shape == (5, 6) and item[CAMERA_TOP].dtype == np.uint8
+    np.testing.assert_allclose(item[OBS_STATE], so101.HOME_LEROBOT, atol=1e-3)  # episodes start at home
+    frames = list(ds.iter_episode_frames(1, CAMERA_WRIST))
+    assert len(frames) == RENDERED.episode_steps and frames[0].shape == (*RENDERED.wrist_size_hw, 3)
+
+
+def test_collected_states_and_actions_are_the_expert_rollout(dataset_root):
+    ds = open_dataset(dataset_root)
+    columns = ds.episode_columns(0)
+    state, action = columns[OBS_STATE], columns[ACTION]
+    assert state.shape == action.shape == (RENDERED.episode_steps, 6)
+    assert (action >= so101.JOINT_LOWER_LEROBOT - 1e-3).all() and (action <= so101.JOINT_UPPER_LEROBOT + 1e-3).all()
+    # the servos follow the goals: each state is close to the previous step's action (degrees / percent)
+    assert np.abs(state[1:, :5] - action[:-1, :5]).max() < 6.0
+    # same seed, same episodes as the evaluation run of the same case
+    rendered = expert_rendered_run()
+    start = ds.get(0)[OBS_STATE]
+    np.testing.assert_allclose(start, so101.HOME_LEROBOT, atol=1e-3)
+    top0 = next(iter(ds.iter_episode_frames(0, CAMERA_TOP))).astype(float)
+    assert np.abs(top0 - rendered.frames[CAMERA_TOP][0, 0].astype(float)).mean() < 12
+    gripper = action[:, 5]
+    assert gripper.max() > 40 and gripper.min() < 5  # opened to grasp, squeezed to hold
+
+
+def test_collect_refuses_bad_arguments_and_keeps_an_existing_dataset(dataset_root):
+    with pytest.raises(ValueError, match="num_episodes"):
+        collect(0, dataset_root.parent / "empty")
+    with pytest.raises(ValueError, match="task"):
+        collect(1, dataset_root.parent / "empty", task="  ")
+    before = sorted(p.relative_to(dataset_root) for p in dataset_root.rglob("*"))
+    with pytest.raises(DatasetError):
+        collect(2, dataset_root, batch_size=2, env_config=RENDERED, video_codec="h264")
+    assert sorted(p.relative_to(dataset_root) for p in dataset_root.rglob("*")) == before
+    assert open_dataset(dataset_root).num_episodes == 2
