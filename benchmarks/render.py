@@ -44,8 +44,8 @@ def main() -> None:
     def render_world(geom_xpos, geom_xmat, cam_xpos, cam_xmat, light):
         return jnp.stack([render.render_camera(scene, geom_xpos, geom_xmat, cam_xpos[c], cam_xmat[c],
                                                fovy_deg=model.cam_fovy[c], height=args.height, width=args.width,
-                                               light=light, shadows=shadows, pixels_per_pass=args.pixels_per_pass or None,
-                                               supersample=args.supersample) for c in cams])
+                                               light=light, shadows=shadows, supersample=args.supersample,
+                                               pixels_per_pass=args.pixels_per_pass or None) for c in cams])
 
     batched = jax.jit(jax.vmap(render_world))
     results = []

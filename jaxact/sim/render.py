@@ -142,7 +142,8 @@ class Light:
         """The model's active lights, in world coordinates at the model's default pose.
 
         Directional lights stay directional; spot and point lights are point lights, spots with MuJoCo's
-        cone (``cutoff`` in degrees, ``exponent``) and both with its ``attenuation``. Ambient is the headlight's ambient plus every active light's; the headlight
+        cone (``cutoff`` in degrees, ``exponent``) and both with its ``attenuation``. Ambient is the
+        headlight's ambient plus every active light's; the headlight
         (``visual/headlight``, when active) shines along each camera's optical axis. A model without
         active lights gets only its headlight, as in MuJoCo.
 
@@ -326,7 +327,7 @@ class RenderScene:
             tex_adr.append(tex_offsets[tex] if tex >= 0 else -1)
             tex_w.append(int(mj_model.tex_width[tex]) if tex >= 0 else 1)
             tex_h.append(int(mj_model.tex_height[tex]) if tex >= 0 else 1)
-            tex_rep.append(np.asarray(mj_model.mat_texrepeat[matid], np.float32) if tex >= 0 else np.ones(2, np.float32))
+            tex_rep.append(np.asarray(mj_model.mat_texrepeat[matid] if tex >= 0 else (1.0, 1.0), np.float32))
             tex_uni.append(bool(mj_model.mat_texuniform[matid]) if tex >= 0 else False)
         texture = np.concatenate(tex_chunks) if tex_chunks else np.ones((1, 3), np.float32)
 

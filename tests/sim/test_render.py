@@ -57,7 +57,8 @@ _PRIMITIVES = {
     "capsule": ['type="capsule" size="0.05 0.12"', 'type="capsule" size="0.08 0.03"', 'type="capsule" size="0.03 0.1"'],
     "ellipsoid": ['type="ellipsoid" size="0.05 0.12 0.08"', 'type="ellipsoid" size="0.1 0.03 0.06"',
                   'type="ellipsoid" size="0.04 0.04 0.12"'],
-    "cylinder": ['type="cylinder" size="0.06 0.1"', 'type="cylinder" size="0.1 0.02"', 'type="cylinder" size="0.03 0.12"'],
+    "cylinder": ['type="cylinder" size="0.06 0.1"', 'type="cylinder" size="0.1 0.02"',
+                 'type="cylinder" size="0.03 0.12"'],
     "box": ['type="box" size="0.05 0.1 0.08"', 'type="box" size="0.12 0.02 0.05"', 'type="box" size="0.04 0.04 0.04"'],
     "plane": ['type="plane" size="0.15 0.1 0.01"', 'type="plane" size="0.08 0.2 0.01"', 'type="plane" size="0 0 0.01"'],
 }
@@ -290,7 +291,8 @@ def test_spotlight_cone_exponent_and_attenuation_follow_mujoco_light_fields():
 
 def test_geom_rgba_override_recolours_and_alpha_zero_hides_geom_and_its_shadow():
     model, data = _model('<geom type="plane" size="1 1 0.1" rgba="0.5 0.5 0.5 1"/>'
-                         '<geom type="sphere" size="0.1" pos="0 0 0.3" rgba="1 0 0 1"/><camera name="cam" pos="0 0 1"/>')
+                         '<geom type="sphere" size="0.1" pos="0 0 0.3" rgba="1 0 0 1"/>'
+                         '<camera name="cam" pos="0 0 1"/>')
     light = Light.directional((0.0, 0.0, -1.0), specular=(0.0, 0.0, 0.0), ambient=(0.2, 0.2, 0.2))
     recoloured = np.array([[0.5, 0.5, 0.5, 1.0], [0.0, 0.0, 1.0, 1.0]], np.float32)
     image = _render(model, data, "cam", 16, 16, light=light, shadows=True, geom_rgba=recoloured)
