@@ -406,6 +406,23 @@ def test_golden_image_made_on_cpu():
     # a silhouette or checker edge (see render.py's docstring); eager op-by-op rendering on the same CPU already
     # changes 1 pixel of 3072 by one level.
     assert changed_pixels <= 0.005 and np.mean(diff > 1) <= 0.002
+    if jax.default_backend() != "cpu":  # on an accelerator, also compare a full SO-101 frame with the host CPU
+        from jaxact.sim import so101
+
+        model = so101.load_model()
+        data = mujoco.MjData(model)
+        data.qpos[: so101.NUM_JOINTS] = so101.HOME_QPOS_RAD
+        mujoco.mj_forward(model, data)
+        scene, light = RenderScene.from_model(model, groups=so101.RENDER_GEOM_GROUPS), Light.from_model(model)
+        images = {}
+        for device in (jax.devices()[0], jax.devices("cpu")[0]):
+            with jax.default_device(device):
+                images[device.platform] = np.stack([_render(model, data, camera, 96, 128, light=light, shadows=True,
+                                                            scene=scene).astype(int) for camera in ("top", "wrist")])
+        frame_diff = np.abs(images[jax.default_backend()] - images["cpu"])
+        print(f"SO-101 96x128 top+wrist, {jax.default_backend()} vs cpu: max |diff| {frame_diff.max()}, pixels "
+              f"changed {np.mean(frame_diff.max(-1) > 0):.4%}, channels off by > 1 level {np.mean(frame_diff > 1):.4%}")
+        assert np.mean(frame_diff.max(-1) > 0) <= 0.005 and np.mean(frame_diff > 1) <= 0.002
 
 
 # ------------------------------------------------------------------------------------- faults
