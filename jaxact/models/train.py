@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -643,6 +643,9 @@ def fit(
         save_norm_stats(run_dir / "norm_stats.json", norm_stats)
     (run_dir / "config.json").write_text(json.dumps(run_config, indent=2, default=str) + "\n")
 
+    if val_data is None and config.early_stopping_patience is not None:
+        warnings.warn("TrainConfig.early_stopping_patience is set but there is no val_data: training runs all "
+                      f"{config.steps} steps (give a validation split to stop early)", stacklevel=2)
     train_step = make_train_step(loss_fn, optimizer, mesh=mesh, compute_dtype=config.compute_dtype)
     eval_step = make_eval_step(loss_fn) if val_data is not None else None
     sink = _MetricsSink(run_dir, config, resume_step, run_config)

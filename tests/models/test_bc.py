@@ -1,7 +1,6 @@
 """The study's BC: architecture, ResNet-18 encoders with torchvision weights, loss, chunked variant, saved policies."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from safetensors.numpy import save_file

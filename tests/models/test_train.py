@@ -201,7 +201,8 @@ def test_early_stopping_triggers_after_patience_evaluations(tmp_path):
 
 def test_progress_bar_reports_rate_and_eta(tmp_path, capsys):
     config = TrainConfig.bc_study(batch_size=4, steps=3, log_every=1, save_every=100, eval_every=100)
-    fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4), run_dir=tmp_path, progress=True)
+    with pytest.warns(UserWarning, match="no val_data"):  # bc_study stops early, which needs a validation split
+        fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4), run_dir=tmp_path, progress=True)
     err = capsys.readouterr().err
     assert "3/3" in err and "<" in err  # tqdm's "elapsed<remaining" ETA
 
