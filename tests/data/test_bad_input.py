@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import TOP, WRIST
-from jaxact.data import DatasetError, FrameTimestampError, open_dataset
+from jaxact.data import Loader, LoaderConfig, DatasetError, FrameTimestampError, open_dataset
 
 DATA_0 = Path("data/chunk-000/file-000.parquet")  # episodes 0 (rows 0-5) and 1 (rows 6-10)
 DATA_1 = Path("data/chunk-000/file-001.parquet")  # episode 2 (rows 0-3)
@@ -269,6 +269,13 @@ def test_timestamp_off_the_video_frames(v3_copy):
                      "tolerance 0.0001")
     with pytest.raises(FrameTimestampError, match=message):
         list(ds.iter_episode_frames(1, WRIST))
+    # The loader's cache fill (decode straight into the cache, on its decode threads) raises the same error.
+    with pytest.raises(FrameTimestampError, match=message):
+        ds.decode_episode_frames(1, WRIST, np.zeros((5, 24, 32, 3), np.uint8), threads=1)
+    with Loader(ds, LoaderConfig(batch_size=2, action_horizon=2, num_decode_workers=2)) as loader:
+        with pytest.raises(FrameTimestampError,  # whichever camera's worker gets there first
+                           match=r"\.mp4: episode 1, frame 3 queries t=0\.(35|95)0000 s .* tolerance 0\.0001 s"):
+            loader.wait_until_cached()
     # Random access decodes the top camera first: all episodes in its file-000, episode 1 from 0.6 s.
     with pytest.raises(FrameTimestampError, match=_names(v3_copy / f"videos/{TOP}/chunk-000/file-000.mp4",
                                                          "episode 1, frame 3", "t=0.950000 s", "at t=0.900000 s")):

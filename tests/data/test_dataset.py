@@ -217,6 +217,48 @@ def test_image_features(tiny_v3_images):
         np.testing.assert_allclose(small[0].reshape(-1, 3).mean(0), frame_image(episode, 0, TOP)[0, 0], atol=1)
 
 
+@pytest.mark.parametrize("version", ["v3", "v21"])
+def test_info_json_path_templates_are_followed(version, request):
+    """Files live wherever info.json's data_path / video_path templates put them, not only at the defaults."""
+    root = request.getfixturevalue("v3_copy" if version == "v3" else "v21_copy")
+    info_path = root / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    with open_dataset(root) as ds:
+        before = [ds.get(i, action_horizon=3) for i in range(ds.num_frames)]
+        moves = {}  # old file -> new file, per the new templates
+        if version == "v3":
+            templates = {"data_path": "tables/c{chunk_index}/part{file_index}.parquet",
+                         "video_path": "media/{video_key}/c{chunk_index}_f{file_index}.mp4"}
+            for old in (root / "data").rglob("*.parquet"):
+                chunk, file = int(old.parent.name.split("-")[1]), int(old.stem.split("-")[1])
+                moves[old] = root / templates["data_path"].format(chunk_index=chunk, file_index=file)
+            for old in (root / "videos").rglob("*.mp4"):
+                chunk, file = int(old.parent.name.split("-")[1]), int(old.stem.split("-")[1])
+                moves[old] = root / templates["video_path"].format(
+                    video_key=old.parent.parent.name, chunk_index=chunk, file_index=file)
+        else:
+            templates = {"data_path": "tables/{episode_chunk}/ep{episode_index}.parquet",
+                         "video_path": "media/{video_key}/{episode_chunk}/ep{episode_index}.mp4"}
+            for old in (root / "data").rglob("*.parquet"):
+                episode = int(old.stem.split("_")[1])
+                moves[old] = root / templates["data_path"].format(episode_chunk=0, episode_index=episode)
+            for old in (root / "videos").rglob("*.mp4"):
+                episode = int(old.stem.split("_")[1])
+                moves[old] = root / templates["video_path"].format(
+                    video_key=old.parent.name, episode_chunk=0, episode_index=episode)
+    assert len(moves) >= 4
+    for old, new in moves.items():
+        new.parent.mkdir(parents=True, exist_ok=True)
+        old.rename(new)
+    info.update(templates)
+    info_path.write_text(json.dumps(info, indent=4))
+    with open_dataset(root) as ds:
+        for index, expected in enumerate(before):
+            item = ds.get(index, action_horizon=3)
+            for key, value in expected.items():
+                np.testing.assert_array_equal(item[key], value, err_msg=f"{version} {key} {index}")
+
+
 def test_package_exports():
     assert jaxact.data.open_dataset is open_dataset
     assert issubclass(jaxact.data.DatasetError, ValueError)
