@@ -79,6 +79,10 @@ DATA_AXIS = "data"
 REPORTERS = ("wandb", "tensorboard")
 
 
+# optax >= 0.2.5 has optax.tree.norm; older releases only optax.global_norm (the same L2 norm over all leaves).
+_tree_norm = optax.tree.norm if hasattr(optax, "tree") and hasattr(optax.tree, "norm") else optax.global_norm
+
+
 class TrainConfigError(ValueError):
     """A bad training setting (names the field and the value expected) or a requested logger not installed."""
 
@@ -203,7 +207,7 @@ def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
 
     def update_fn(updates, state, params=None):
         del params
-        norm = optax.tree.norm(updates)
+        norm = _tree_norm(updates)
         scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
         return jax.tree_util.tree_map(lambda g: (g * scale).astype(g.dtype), updates), state
 
@@ -327,7 +331,7 @@ def make_train_step(
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
-        metrics.update(loss=loss, grad_norm=optax.tree.norm(grads), param_norm=optax.tree.norm(params))
+        metrics.update(loss=loss, grad_norm=_tree_norm(grads), param_norm=_tree_norm(params))
         new_state = state.replace(params=params, opt_state=opt_state, step=state.step + 1,
                                   rng=jax.random.key_data(rng))
         return new_state, metrics
@@ -657,8 +661,7 @@ def fit(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
-    sums: dict[str, jax.Array] = {}
-    window = 0
+    window: list[dict[str, jax.Array]] = []
     window_start = time.perf_counter()
     try:
         batches = iter(train_data)
@@ -674,16 +677,16 @@ def fit(
                                        f"{config.batch_size} (use drop_last=True on the loader)")
             state, metrics = train_step(state, device_batch)
             step += 1
-            for key, value in metrics.items():
-                sums[key] = sums[key] + value if key in sums else value
-            window += 1
+            window.append(metrics)  # device scalars: read back only when logging (no sync per step)
             if step % config.log_every == 0 or step == config.steps:
-                means = {k: float(v) / window for k, v in jax.device_get(sums).items()}
+                host = jax.device_get(window)
+                means = {key: float(np.mean([m[key] for m in host])) for key in host[0]}
                 elapsed = time.perf_counter() - window_start
-                sink.write({"step": step, "split": "train", **means, "steps_per_s": window / max(elapsed, 1e-9)})
+                sink.write({"step": step, "split": "train", **means,
+                            "steps_per_s": len(host) / max(elapsed, 1e-9)})
                 if bar is not None:
                     bar.set_postfix(loss=f"{means['loss']:.4g}", refresh=False)
-                sums, window, window_start = {}, 0, time.perf_counter()
+                window, window_start = [], time.perf_counter()
             val_metrics = None
             if eval_step is not None and (step % config.eval_every == 0 or step == config.steps):
                 val_metrics = evaluate(eval_step, state, val_data, mesh=mesh, max_batches=config.val_max_batches)
