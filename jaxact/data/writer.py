@@ -25,6 +25,15 @@ it was (the episode stays buffered for a retry); a crash at any point leaves the
 readable, since no saved file is ever opened for writing in place. :meth:`DatasetWriter.resume` adds episodes to
 a finished dataset in new files after the last ones, as lerobot's ``resume`` does.
 
+Cost of rewriting whole files (measured on a shared 2-core CPU, study layout: 2 cameras 480x640 AV1, 337
+frames per episode, ~3.2 MB of mp4 per camera per episode): ``save_episode`` takes ~4.5 s wall / 6.7 CPU-s, almost
+all of it encoding; the part that grows is the packet copy of each camera's current mp4, 0.012 s onto a 3 MB file
+(episode 2) and 0.25 s onto 158 MB (episode 50), so episode 50 saves ~0.5 s (~11%) slower than episode 1 and a
+50-episode recording spends ~13 s of ~225 s re-copying. ``video_files_size_in_mb`` (200 MB) bounds it: past the
+cap a new file starts, so no save copies more than ~200 MB per camera. The data and episodes parquet rewrites
+hold numbers only (~0.01 s). Appending in place (LeRobot keeps its writers open) was not adopted: it would give up
+the guarantee that every saved episode stays readable after a crash.
+
 Differences from lerobot 0.6.1's own writer, all invisible to its reader: files are rewritten whole at each
 ``save_episode`` instead of kept open (``ParquetWriter`` left open means an unreadable file after a crash);
 tasks new in an episode get indices in order of first appearance (lerobot: ``list(set(tasks))`` order); the
@@ -887,7 +896,9 @@ class DatasetWriter:
         Every new or changed file is first written under a temporary name; only when all of them are complete
         are they renamed into place (videos, data, tasks, episodes, stats.json, info.json last). If anything
         fails before that, nothing in the dataset has changed and the episode stays buffered: call
-        ``save_episode()`` again or ``discard_episode()``.
+        ``save_episode()`` again or ``discard_episode()``. Time: the episode's encoding plus a packet copy of
+        each camera's current mp4 (at most ``video_files_size_in_mb``; measured in the module docstring: ~0.25 s
+        per camera at episode 50 of the study layout, beside ~4.5 s of encoding).
         """
         self._check_open()
         length = len(self._frame_tasks)
