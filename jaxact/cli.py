@@ -1,0 +1,302 @@
+"""The ``jaxact`` command: ``collect`` sim demonstrations, ``train`` ACT or BC on a dataset, ``eval`` in the sim.
+
+    jaxact collect datasets/sim --episodes 50
+    jaxact train datasets/sim runs/act --model act --steps 20000
+    jaxact eval runs/act --condition lighting --episodes 100 --out runs/act/eval_lighting
+    jaxact eval expert --episodes 100
+
+Each subcommand parses its arguments and calls the library: ``jaxact.sim.collect``,
+``jaxact.models.pipeline.train_policy``, ``jaxact.models.pipeline.load_policy`` + ``jaxact.sim.evaluate``.
+Units are LeRobot's throughout (joint positions in degrees, gripper 0-100); sizes are pixels (height x width).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from jaxact.features import CAMERA_TOP, CAMERA_WRIST
+
+__all__ = ["main", "build_parser", "parse_size", "parse_assignments", "format_rate_table", "env_config_for_policy"]
+
+EXPERT = "expert"
+SUBTASKS = ("pick", "place", "full")
+
+
+# --------------------------------------------------------------------------------------------- parsing helpers
+def parse_size(text: str) -> tuple[int, int]:
+    """'72x96' -> (72, 96): (height, width) in pixels."""
+    parts = text.lower().split("x")
+    try:
+        height, width = (int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH in pixels such as 72x96, got {text!r}") from None
+    if height < 1 or width < 1:
+        raise argparse.ArgumentTypeError(f"expected positive HEIGHTxWIDTH, got {text!r}")
+    return height, width
+
+
+def parse_split(text: str) -> tuple[float, ...]:
+    """'0.8,0.2,0' (fractions summing to 1) or '40,5,5' (episode counts) -> a 3-tuple."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected TRAIN,VAL,TEST such as 0.8,0.2,0 or 40,5,5, got {text!r}")
+    try:
+        if all(p.isdigit() for p in parts):
+            return tuple(int(p) for p in parts)
+        return tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three numbers TRAIN,VAL,TEST, got {text!r}") from None
+
+
+def parse_assignments(items: Sequence[str], what: str) -> dict[str, Any]:
+    """['dim_model=128', 'pre_norm=true'] -> {'dim_model': 128, 'pre_norm': True}; values are JSON, else strings."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"jaxact: {what} expects FIELD=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+        if isinstance(out[key], list):
+            out[key] = tuple(tuple(v) if isinstance(v, list) else v for v in out[key])
+    return out
+
+
+def format_rate_table(results: Mapping[str, Any]) -> str:
+    """Rows policy x (pick, place, full): rate and Wilson 95% interval, from ``{name: EvalResult}``."""
+    name_width = max(8, *(len(n) for n in results))
+    header = f"{'policy':<{name_width}}  {'episodes':>8}  " + "  ".join(f"{s + ' (95% CI)':>24}" for s in SUBTASKS)
+    lines = [header, "-" * len(header)]
+    for name, result in results.items():
+        cells = []
+        for subtask in SUBTASKS:
+            entry = result[subtask]
+            lo, hi = entry["ci95"]
+            cells.append(f"{100 * entry['rate']:5.1f}% [{100 * lo:5.1f}, {100 * hi:5.1f}]".rjust(24))
+        lines.append(f"{name:<{name_width}}  {result['pick']['episodes']:>8}  " + "  ".join(cells))
+    return "\n".join(lines)
+
+
+def env_config_for_policy(policy, base=None, image_size: tuple[int, int] | None = None):
+    """The ``EnvConfig`` to evaluate ``policy`` in: the camera sizes ACT was trained at (its config's
+    ``image_shapes``), else ``image_size``, else ``base``'s. BC resizes inside the model, so any size works."""
+    from jaxact.sim.env import EnvConfig
+
+    base = base or EnvConfig()
+    sizes = {}
+    config = getattr(policy, "model_config", None)
+    if image_size is not None:
+        sizes = {"top_size_hw": tuple(image_size), "wrist_size_hw": tuple(image_size)}
+    elif getattr(policy, "model_type", None) == "act" and config is not None:
+        for key, shape in zip(config.image_keys, config.image_shapes):
+            if key == CAMERA_TOP:
+                sizes["top_size_hw"] = tuple(shape)
+            elif key == CAMERA_WRIST:
+                sizes["wrist_size_hw"] = tuple(shape)
+    return dataclasses.replace(base, **sizes)
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends "(default: ...)" unless the help already states the default or there is none to state."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or "preset" in text or default is None or default is False or default == []
+                or default is argparse.SUPPRESS or not action.option_strings):
+            return text
+        return text + " (default: %(default)s)"
+
+
+# ------------------------------------------------------------------------------------------------ commands
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from jaxact.sim import EnvConfig, collect
+
+    env = EnvConfig(control_hz=args.control_hz, episode_steps=args.episode_steps,
+                    top_size_hw=args.top_size or args.image_size, wrist_size_hw=args.wrist_size or args.image_size)
+    summary = collect(args.episodes, args.out_dir, condition=args.condition, seed=args.seed,
+                      batch_size=args.batch_size, env_config=env, task=args.task, video_codec=args.codec,
+                      keep_failed=args.keep_failed, max_attempts=args.max_attempts, verbose=not args.quiet)
+    print(json.dumps(summary, indent=2, default=str))
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from jaxact.models.pipeline import train_policy
+    from jaxact.models.train import TrainConfig
+
+    model_overrides = parse_assignments(args.model_set, "--model-set")
+    for name in ("chunk_size", "n_action_steps", "dim_model"):
+        value = getattr(args, name)
+        if value is not None:
+            model_overrides[name] = value
+    train_overrides = parse_assignments(args.train_set, "--train-set")
+    for name in ("steps", "batch_size", "lr", "backbone_lr", "seed", "eval_every", "save_every", "log_every"):
+        value = getattr(args, name)
+        if value is not None:
+            train_overrides[name] = value
+    if args.lr is not None and args.backbone_lr is None:
+        train_overrides["backbone_lr"] = args.lr
+    preset = TrainConfig.act_study if args.model == "act" else TrainConfig.bc_study
+    train_config = preset(**train_overrides)
+    trained = train_policy(args.dataset, args.run_dir, model_type=args.model, model_overrides=model_overrides,
+                           train_config=train_config, split=args.split, split_seed=args.split_seed,
+                           image_size=args.image_size, backbone_weights=args.backbone_weights,
+                           resume=args.resume, progress=not args.quiet)
+    report = {"run_dir": str(trained.run_dir), "policy_dir": str(trained.policy_dir),
+              "steps": trained.fit.step, "stopped_early": trained.fit.stopped_early,
+              "best_step": trained.fit.best_step, "best_val_mae": trained.fit.best_val_mae,
+              "split": {k: v.tolist() for k, v in trained.split.items()},
+              "metrics": str(trained.run_dir / "metrics.jsonl")}
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from jaxact.sim import EnvConfig, ScriptedExpert, evaluate
+
+    base = EnvConfig(control_hz=args.control_hz, episode_steps=args.episode_steps)
+    if args.policy == EXPERT:
+        policy = ScriptedExpert(control_hz=args.control_hz)
+        env = env_config_for_policy(policy, base, args.image_size)
+        if not (args.out and args.videos):
+            env = dataclasses.replace(env, render=False)  # the expert reads the simulator truth, not images
+    else:
+        from jaxact.models.pipeline import load_policy
+        from jaxact.models.policy import Execution
+
+        policy = load_policy(args.policy)
+        if args.n_action_steps is not None or args.temporal_ensemble_coeff is not None or args.ema_alpha is not None:
+            saved, ensemble = policy.execution, args.temporal_ensemble_coeff
+            policy = policy.with_execution(Execution(
+                n_action_steps=1 if ensemble is not None else (args.n_action_steps or saved.n_action_steps),
+                temporal_ensemble_coeff=ensemble,
+                ema_alpha=args.ema_alpha if args.ema_alpha is not None else saved.ema_alpha))
+        env = env_config_for_policy(policy, base, args.image_size)
+    result = evaluate(policy, condition=args.condition, num_episodes=args.episodes, seed=args.seed,
+                      batch_size=args.batch_size, env_config=env, out_dir=args.out, num_videos=args.videos,
+                      verbose=not args.quiet)
+    if args.table:
+        print(result.table())
+    print(format_rate_table({Path(args.policy).name if args.policy != EXPERT else EXPERT: result}))
+    for path in [*result.files.values(), *result.video_paths]:
+        print(f"wrote {path}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    from jaxact.sim.collect import DEFAULT_TASK
+    from jaxact.sim.env import CONDITIONS, EnvConfig
+
+    env_defaults = EnvConfig()
+    default_size = "x".join(map(str, env_defaults.top_size_hw))
+    parser = argparse.ArgumentParser(
+        prog="jaxact", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True, metavar="{collect,train,eval}")
+    fmt = _HelpFormatter
+
+    collect = commands.add_parser(
+        "collect", formatter_class=fmt, help="scripted sim demonstrations -> a LeRobotDataset v3.0 folder",
+        description="Roll the scripted expert out in the MJX SO-101 scene (batched) and write the episodes it "
+                    "completed as a new LeRobotDataset v3.0 (cameras observation.images.top/wrist as video, "
+                    "observation.state and action in degrees / gripper 0-100, fps = control rate).")
+    collect.add_argument("out_dir", type=Path, help="new dataset folder (must not exist)")
+    collect.add_argument("--episodes", type=int, default=50, help="episodes to write")
+    collect.add_argument("--condition", choices=CONDITIONS, default="in_distribution", help="scene randomisation")
+    collect.add_argument("--seed", type=int, default=0, help="episode i starts from fold_in(PRNGKey(seed), i)")
+    collect.add_argument("--batch-size", type=int, default=None, help="worlds simulated at once (default min(16, episodes))")
+    collect.add_argument("--image-size", type=parse_size, default=default_size, help="both cameras, HEIGHTxWIDTH pixels")
+    collect.add_argument("--top-size", type=parse_size, default=None, help="top camera HEIGHTxWIDTH (overrides --image-size)")
+    collect.add_argument("--wrist-size", type=parse_size, default=None, help="wrist camera HEIGHTxWIDTH (overrides --image-size)")
+    collect.add_argument("--episode-steps", type=int, default=env_defaults.episode_steps, help="control steps per episode (at --control-hz)")
+    collect.add_argument("--control-hz", type=float, default=env_defaults.control_hz, help="control and dataset rate in Hz")
+    collect.add_argument("--task", default=DEFAULT_TASK, help="task string stored with every frame")
+    collect.add_argument("--codec", default="libsvtav1", choices=("libsvtav1", "h264", "hevc"), help="video codec")
+    collect.add_argument("--keep-failed", action="store_true", help="also write episodes the expert did not complete")
+    collect.add_argument("--max-attempts", type=int, default=None,
+                         help="episodes to try at most (default 2 x episodes + batch size)")
+    collect.add_argument("--quiet", action="store_true", help="no progress lines")
+    collect.set_defaults(run=_cmd_collect)
+
+    train = commands.add_parser(
+        "train", formatter_class=fmt, help="train ACT or BC on any LeRobotDataset folder",
+        description="Train ACT (LeRobot 0.6.1's model and AdamW preset) or the study's BC on a LeRobotDataset "
+                    "(v3.0 or v2.1) folder: split by whole episodes, normalisation statistics from the training "
+                    "episodes, orbax checkpoints, metrics.jsonl and loss.png in RUN_DIR, the best checkpoint's "
+                    "policy (by validation MAE in degrees / gripper units) in RUN_DIR/policy. Defaults not shown "
+                    "here are the presets': ACT lr 1e-5, batch 8, 100k steps; BC Adam lr 1e-5, batch 32, early "
+                    "stopping.")
+    train.add_argument("dataset", type=Path, help="LeRobotDataset folder (holds meta/info.json)")
+    train.add_argument("run_dir", type=Path, help="output folder (refused if it holds checkpoints, unless --resume)")
+    train.add_argument("--model", choices=("act", "bc"), default="act", help="policy type")
+    train.add_argument("--steps", type=int, default=None, help="optimizer updates (preset: ACT 100000, BC 50000)")
+    train.add_argument("--batch-size", type=int, default=None, help="samples per update (preset: ACT 8, BC 32)")
+    train.add_argument("--lr", type=float, default=None, help="learning rate (preset 1e-5; also the backbone's unless --backbone-lr)")
+    train.add_argument("--backbone-lr", type=float, default=None, help="learning rate of the ResNet-18 backbone")
+    train.add_argument("--seed", type=int, default=None, help="init / dropout / VAE noise seed (preset 1000)")
+    train.add_argument("--eval-every", type=int, default=None, help="validate every N steps (preset: ACT 5000, BC 500)")
+    train.add_argument("--save-every", type=int, default=None, help="checkpoint every N steps (preset: ACT 20000, BC 500)")
+    train.add_argument("--log-every", type=int, default=None, help="write train metrics every N steps (preset: ACT 200, BC 100)")
+    train.add_argument("--chunk-size", type=int, default=None, help="actions predicted per call (ACT default 100, BC 1)")
+    train.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (default: chunk size)")
+    train.add_argument("--dim-model", type=int, default=None, help="ACT transformer width (default 512)")
+    train.add_argument("--image-size", type=parse_size, default=None,
+                       help="resize frames to HEIGHTxWIDTH pixels for training (default: native size)")
+    train.add_argument("--split", type=parse_split, default="0.8,0.2,0",
+                       help="TRAIN,VAL,TEST fractions (sum 1) or episode counts")
+    train.add_argument("--split-seed", type=int, default=0, help="seed of the episode split and the sample order")
+    train.add_argument("--backbone-weights", type=Path, default=None,
+                       help="local torchvision resnet18 .pth/.safetensors to start the backbone from (nothing is downloaded)")
+    train.add_argument("--model-set", action="append", default=[], metavar="FIELD=VALUE",
+                       help="any ACTConfig / BCConfig field, e.g. n_encoder_layers=2 (JSON values; repeatable)")
+    train.add_argument("--train-set", action="append", default=[], metavar="FIELD=VALUE",
+                       help="any TrainConfig field, e.g. compute_dtype=bfloat16 (JSON values; repeatable)")
+    train.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly where it stopped")
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
+    train.set_defaults(run=_cmd_train)
+
+    evaluate = commands.add_parser(
+        "eval", formatter_class=fmt, help="batch sim evaluation of a checkpoint, an exported policy or the expert",
+        description="Evaluate a policy in the MJX SO-101 scene, all worlds of a batch in one jitted rollout: "
+                    "pick / place / full success rates with Wilson 95% intervals, the per-episode table, and "
+                    "with --out summary.json, episodes.csv and mp4s of the first episodes.")
+    evaluate.add_argument("policy", help="'expert' (the scripted expert), a training run folder (its policy/ or "
+                                         "best checkpoint), a saved policy folder, or a LeRobot pretrained_model folder")
+    evaluate.add_argument("--condition", choices=CONDITIONS, default="in_distribution", help="scene randomisation")
+    evaluate.add_argument("--episodes", type=int, default=50, help="episodes to roll out")
+    evaluate.add_argument("--seed", type=int, default=1, help="episode i starts from fold_in(PRNGKey(seed), i)")
+    evaluate.add_argument("--batch-size", type=int, default=None, help="worlds per rollout (default min(64, episodes))")
+    evaluate.add_argument("--episode-steps", type=int, default=env_defaults.episode_steps, help="control steps per episode")
+    evaluate.add_argument("--control-hz", type=float, default=env_defaults.control_hz, help="control rate in Hz (must match the training data)")
+    evaluate.add_argument("--image-size", type=parse_size, default=None,
+                          help=f"camera HEIGHTxWIDTH pixels (default: ACT's training size, else {default_size})")
+    evaluate.add_argument("--n-action-steps", type=int, default=None, help="override the policy's actions per chunk")
+    evaluate.add_argument("--temporal-ensemble-coeff", type=float, default=None,
+                          help="ACT's temporal ensembling with this coefficient, predicting every step (the paper: 0.01)")
+    evaluate.add_argument("--ema-alpha", type=float, default=None,
+                          help="EMA smoothing of executed actions, a = alpha * new + (1 - alpha) * previous (BC: 0.5)")
+    evaluate.add_argument("--out", type=Path, default=None, help="folder for summary.json, episodes.csv and videos")
+    evaluate.add_argument("--videos", type=int, default=2, help="episodes written as mp4 (with --out)")
+    evaluate.add_argument("--table", action="store_true", help="also print the per-episode table")
+    evaluate.add_argument("--quiet", action="store_true", help="no progress lines")
+    evaluate.set_defaults(run=_cmd_eval)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``jaxact`` console script; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    return int(args.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
