@@ -190,7 +190,7 @@ def test_init_act_loads_a_local_backbone_file_and_uses_lerobots_init(tmp_path):
     config = act.ACTConfig(dim_model=64, n_heads=4, dim_feedforward=96, n_encoder_layers=1,
                            n_vae_encoder_layers=1, latent_dim=8, chunk_size=5, n_action_steps=5,
                            image_keys=("observation.images.top",), image_shapes=((32, 32),))
-    params, constants = act.init_act(jax.random.key(0), config, backbone_weights=path)
+    params, constants = act.init_act(jax.random.key(0), config, backbone_weights=path, image_size=(32, 32))
     np.testing.assert_array_equal(params["backbone"]["layer2_0"]["downsample_conv"]["kernel"],
                                   backbone["params"]["layer2_0"]["downsample_conv"]["kernel"])
     np.testing.assert_array_equal(constants["backbone"]["bn1"]["running_var"], backbone["constants"]["bn1"]["running_var"])

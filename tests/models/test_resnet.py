@@ -175,27 +175,32 @@ def test_forward_matches_float64_reference_with_odd_sizes():
 
 def test_bfloat16_compute_keeps_float32_params_and_stays_close():
     variables = resnet.torchvision_to_flax(_torchvision_state_dict())
-    images = np.random.default_rng(2).standard_normal((1, 64, 64, 3)).astype(np.float32)
-    full = resnet.ResNet18().apply(variables, images)
-    half = resnet.ResNet18(dtype=jnp.bfloat16).apply(variables, images)
+    images = np.random.default_rng(2).standard_normal((1, 40, 40, 3)).astype(np.float32)
+    full = jax.jit(resnet.ResNet18().apply)(variables, images)
+    half = jax.jit(resnet.ResNet18(dtype=jnp.bfloat16).apply)(variables, images)
     assert half.dtype == jnp.bfloat16
-    init = resnet.ResNet18(dtype=jnp.bfloat16).init(jax.random.key(0), images)
+    init = jax.eval_shape(resnet.ResNet18(dtype=jnp.bfloat16).init, jax.random.key(0), images)
     assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(init))
     rel = np.linalg.norm(np.asarray(half, np.float32) - full) / np.linalg.norm(full)
     assert rel < 0.05
 
 
 def test_frozen_bn_stats_are_constants_not_params():
-    variables = resnet.init_resnet18(jax.random.key(0), (32, 32))
+    variables = jax.eval_shape(resnet.init_resnet18, jax.random.key(0))
     assert set(variables) == {"params", resnet.CONSTANTS}
     assert set(variables[resnet.CONSTANTS]["bn1"]) == {"weight", "bias", "running_mean", "running_var"}
     assert "bn1" not in variables["params"]
-    # Gradients flow only to the conv kernels; the BN constants are an input, not a trainable leaf.
-    x = jnp.ones((1, 32, 32, 3))
-    grads = jax.grad(lambda p: resnet.ResNet18().apply({"params": p, "constants": variables["constants"]}, x).sum())(
-        variables["params"]
-    )
-    assert jax.tree.structure(grads) == jax.tree.structure(variables["params"])
+    assert set(variables[resnet.CONSTANTS]["layer2_0"]) == {"bn1", "bn2", "downsample_bn"}
+    # FrozenBatchNorm: y = x * w / sqrt(var + 1e-5) + (b - mean * w / sqrt(var + 1e-5)), stats from "constants".
+    bn = resnet.FrozenBatchNorm()
+    stats = {"weight": jnp.array([2.0, 0.5]), "bias": jnp.array([1.0, -1.0]),
+             "running_mean": jnp.array([3.0, -2.0]), "running_var": jnp.array([4.0, 0.25])}
+    x = jnp.array([[[[1.0, 2.0]]]])
+    y = bn.apply({resnet.CONSTANTS: stats}, x)
+    scale = np.array([2.0, 0.5]) / np.sqrt(np.array([4.0, 0.25]) + 1e-5)
+    np.testing.assert_allclose(y[0, 0, 0], np.array([1.0, 2.0]) * scale + np.array([1.0, -1.0])
+                               - np.array([3.0, -2.0]) * scale, rtol=1e-6)
+    assert set(bn.init(jax.random.key(0), x)) == {resnet.CONSTANTS}  # no trainable parameters at all
 
 
 def test_load_torchvision_pth_and_safetensors(tmp_path):
