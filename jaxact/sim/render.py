@@ -370,10 +370,15 @@ def _safe(x):
     return jnp.where(jnp.abs(x) < _TINY, _TINY, x)
 
 
+def _materialise(x):
+    """x, computed into its own buffer: a reduction is a fusion root that XLA does not duplicate into its
+    consumers (``optimization_barrier`` is removed before fusion and does not stop that); adding 0 is exact."""
+    return jnp.sum(jnp.stack([x, jnp.zeros_like(x)], axis=-1), axis=-1)
+
+
 def _hoist(x):
-    """Materialise a per-geom (1, n) term before the (rays x geoms) fusion, so it is computed once per geom
-    rather than once per ray (XLA would otherwise recompute cheap broadcast operands inside the fusion)."""
-    return jax.lax.optimization_barrier(x) if x.shape[0] == 1 else x
+    """A per-geom (1, n) term computed once per geom, not once per (ray, geom) inside the fusion."""
+    return _materialise(x) if x.shape[0] == 1 else x
 
 
 def _group_distances(gtype, pos, mat, size, origin, direction, tmin):
@@ -465,6 +470,9 @@ def _nearest(scene: RenderScene, pos, mat, origin, direction, tmin, *, visible=N
 
     visible: optional (D,) bool, False hides a drawn geom (e.g. alpha 0 in a per-world colour override).
     """
+    # materialise the rays first: XLA would otherwise recompute their producers (for shadow rays: the whole
+    # primary hit and normal) inside every (rays x geoms) fusion
+    origin, direction = _materialise(origin), _materialise(direction)
     best_t, best_i = None, None
     for gtype, start, stop in scene.groups:
         if skip_planes and gtype == PLANE:
