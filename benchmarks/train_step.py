@@ -131,7 +131,10 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict) -> dict:
     }
     peak = peak_flops(devices[0].device_kind, dtype)
     if flops and peak:
-        result["mfu"] = flops * steps_per_s / (peak * len(devices))
+        # One device: the step's FLOPs over the card's peak. Several: XLA's SPMD module (and its cost analysis)
+        # is per device, so the same ratio is the per-device utilisation; said so in the key.
+        key = "mfu" if len(devices) == 1 else "mfu_per_device_assuming_per_device_cost_analysis"
+        result[key] = flops * steps_per_s / peak
         result["mfu_peak_flops_per_device"] = peak
     if not args.no_predict:
         result.update(bench_predict(args, cfg, params, constants, norm_stats))
