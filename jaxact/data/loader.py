@@ -21,7 +21,8 @@ How it works:
   ``(num_samples, H, W, 3)``, in RAM (an anonymous memory mapping) or, with ``cache_dir``, in a memory-mapped file
   per camera. Before decoding an episode its worker faults the episode's cache pages in with one
   ``madvise(MADV_POPULATE_WRITE)`` (Linux >= 5.14; elsewhere pages fault on first write): a page fault per 4 KiB
-  during the copy cost about 0.5 ms per 480x640 frame, a quarter of its decode. Each decoder gets
+  during the copy cost about 0.5 ms per 480x640 frame, a quarter of its decode; in bulk, the kernel's zeroing
+  costs about 0.15 ms. Each decoder gets
   ``max(1, CPUs // decode threads)`` FFmpeg threads, so the workers never oversubscribe the cores (libdav1d
   otherwise starts about 1.5 threads per core in every decoder). Batches of the first epoch wait only for the
   episodes they need; every later batch is a fancy-indexing gather from the cache.
@@ -99,9 +100,14 @@ def prefault(array: np.ndarray) -> bool:
 
 
 def _anonymous_array(shape: tuple[int, ...]) -> np.ndarray:
-    """A zeroed uint8 array of ``shape`` in its own page-aligned anonymous mapping (pages fault in on use)."""
+    """A zeroed uint8 array of ``shape`` in its own private, page-aligned anonymous mapping (pages fault in on use).
+
+    Private, not Python's default shared mapping (shmem, slower to fault), and on 4 KiB pages: decoding into it
+    measured 549 frames/CPU-s at 480x640, against 520 shared and 484 with transparent huge pages advised.
+    """
     nbytes = int(np.prod(shape))
-    return np.frombuffer(mmap.mmap(-1, max(nbytes, 1)), dtype=np.uint8, count=nbytes).reshape(shape)
+    mapping = mmap.mmap(-1, max(nbytes, 1), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    return np.frombuffer(mapping, dtype=np.uint8, count=nbytes).reshape(shape)
 
 
 class CacheBudgetError(ValueError):
