@@ -147,8 +147,8 @@ def test_iter_episode_frames_seeks_once(tiny_v3, monkeypatch):
         def __getattr__(self, name):
             return getattr(self._container, name)
 
-    def counting_open(path):
-        container, stream = real_open(path)
+    def counting_open(path, threads=None):
+        container, stream = real_open(path, threads)
         return CountingContainer(container), stream
 
     monkeypatch.setattr(video, "_open", counting_open)
@@ -156,6 +156,9 @@ def test_iter_episode_frames_seeks_once(tiny_v3, monkeypatch):
     seeks.clear()
     frames = list(ds.iter_episode_frames(1, TOP))
     assert len(frames) == LENGTHS[1] and len(seeks) == 1
+    # The loader's path (straight into the cache) too.
+    assert ds.decode_episode_frames(1, TOP, np.zeros((LENGTHS[1], HEIGHT, WIDTH, 3), np.uint8), threads=1) == LENGTHS[1]
+    assert len(seeks) == 2 and seeks[1] == seeks[0]
     # The seek targets the episode's first frame inside the file: from_timestamp 0.6 s, minus one tick.
     container, stream = real_open(ds._video_file[TOP][1])
     assert seeks[0][0] == round(0.6 / stream.time_base) - 1

@@ -9,6 +9,7 @@ The tests at the end run the loader on real LeRobot v3.0 datasets written with `
 from __future__ import annotations
 
 import json
+import mmap
 import shutil
 import subprocess
 import sys
@@ -27,8 +28,11 @@ from jaxact.data.loader import (
     CacheBudgetError,
     Loader,
     LoaderConfig,
+    _anonymous_array,
+    available_cpus,
     epoch_permutation,
     gather_action_chunks,
+    prefault,
     split_episodes,
 )
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, OBS_STATE
@@ -368,6 +372,49 @@ def test_norm_stats_come_from_the_loader_episodes_only():
     assert {"q01", "q50", "q99"} <= set(stats[OBS_STATE]) and {"q01", "q99"} <= set(stats[ACTION])
     everything = np.concatenate([ds.episode_columns(e)[OBS_STATE] for e in ds.episode_indices])
     assert not np.allclose(stats[OBS_STATE]["mean"], everything.mean(0), rtol=1e-3)
+
+
+class IntoArrayDataset(ArrayDataset):
+    """ArrayDataset with the reader's fast path: frames written into the caller's rows, threads recorded."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.threads_seen = []
+
+    def decode_episode_frames(self, episode_index, camera_key, out, *, size=None, threads=None, stop=None):
+        self.threads_seen.append(threads)
+        count = 0
+        for frame in self.iter_episode_frames(episode_index, camera_key, size=size):
+            if stop is not None and stop():
+                break
+            out[count] = frame
+            count += 1
+        return count
+
+
+@pytest.mark.parametrize("workers", [1, 2, 64])
+def test_cache_fill_uses_decode_episode_frames_with_threads_that_fill_the_cores(workers):
+    ds = IntoArrayDataset()
+    with Loader(ds, LoaderConfig(batch_size=4, action_horizon=3, num_decode_workers=workers)) as loader:
+        loader.wait_until_cached()
+        batch = loader.get_batch(np.arange(loader.num_samples))
+    jobs = len(ds.episode_indices) * len(ds.camera_keys)
+    assert len(ds.threads_seen) == jobs and len(ds.decode_calls) == jobs  # each (episode, camera) once
+    assert set(ds.threads_seen) == {max(1, available_cpus() // min(workers, jobs))}
+    for row, (episode, frame) in enumerate(zip(batch["episode_index"], batch["frame_index"])):
+        for key in ds.camera_keys:
+            np.testing.assert_array_equal(batch[key][row], ds.frames(episode, key)[frame])
+
+
+def test_prefault_keeps_the_contents_of_any_slice():
+    cache = _anonymous_array((5, 7, 9, 3))
+    assert cache.flags.writeable and not cache.any() and cache.ctypes.data % mmap.PAGESIZE == 0
+    cache[:] = np.arange(cache.size, dtype=np.int64).reshape(cache.shape) % 251
+    before = cache.copy()
+    for rows in (cache[1:3], cache[4:], cache):  # unaligned starts: the page below is populated, not written
+        prefault(rows)
+    np.testing.assert_array_equal(cache, before)
+    assert prefault(cache[:, :, ::2]) is False  # not contiguous: nothing done
 
 
 def test_memory_mapped_cache_gives_identical_batches_and_is_removed_at_close(tmp_path):
