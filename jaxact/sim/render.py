@@ -490,7 +490,8 @@ def _nearest(scene: RenderScene, pos, mat, origin, direction, tmin, *, visible=N
             best_i = jnp.where(closer, group_i, best_i) if with_index else None
     if best_t is None:  # every group skipped
         best_t = jnp.full((max(origin.shape[0], direction.shape[0]),), jnp.inf, jnp.float32)
-    return best_t, best_i
+    # materialised: single-geom groups are plain elementwise code that every consumer would otherwise redo
+    return _materialise(best_t), (None if best_i is None else _materialise(best_i))
 
 
 def _drawn_poses(scene: RenderScene, geom_xpos, geom_xmat):
@@ -551,7 +552,8 @@ def _surface(scene: RenderScene, pos, mat, idx, points):
     """Outward world normals (R, 3) and local hit points (3-tuple of (R,)) at ``points`` on drawn geoms ``idx``."""
     p_pos, p_mat, size = pos[idx], mat[idx], scene.size[idx]
     rel = tuple(points[:, k] - p_pos[:, k] for k in range(3))
-    local = tuple(_dot(rel, tuple(p_mat[:, j, k] for j in range(3))) for k in range(3))
+    local = _materialise(jnp.stack([_dot(rel, tuple(p_mat[:, j, k] for j in range(3))) for k in range(3)], axis=1))
+    local = (local[:, 0], local[:, 1], local[:, 2])
     gtype = jnp.zeros(idx.shape, jnp.int32)
     for t, start, stop in scene.groups:
         gtype = jnp.where((idx >= start) & (idx < stop), t, gtype)
@@ -575,7 +577,9 @@ def _surface(scene: RenderScene, pos, mat, idx, points):
     for t, _, _ in scene.groups:
         for k in range(3):
             normal_local[k] = jnp.where(gtype == t, candidates[t][k], normal_local[k])
-    normal = [_dot(tuple(normal_local), tuple(p_mat[:, k, j] for j in range(3))) for k in range(3)]
+    normal_local = _materialise(jnp.stack(normal_local, axis=1))
+    normal_local = (normal_local[:, 0], normal_local[:, 1], normal_local[:, 2])
+    normal = [_dot(normal_local, tuple(p_mat[:, k, j] for j in range(3))) for k in range(3)]
     length = jnp.sqrt(_dot(normal, normal))
     normal = jnp.stack([n / jnp.maximum(length, _TINY) for n in normal], axis=1)
     return normal, local, gtype
@@ -613,10 +617,12 @@ def _shade(scene: RenderScene, pos, mat, light: Light, rgba_drawn, origin, direc
     points = origin + t_safe[:, None] * direction
     normal, local, gtype = _surface(scene, pos, mat, idx, points)
     facing = _rowdot(normal, direction) > 0
-    normal = jnp.where(facing, -normal, normal)
+    # per-pixel values many later expressions read: computed once, not re-derived inside each consumer fusion
+    normal = _materialise(jnp.where(facing, -normal, normal))
     base = rgba_drawn[idx, :3]
     if scene.textured:
         base = base * _texture_rgb(scene, idx, local, gtype)
+    base, points = _materialise(base), _materialise(points)
     spec_strength, exponent = scene.specular[idx][:, None], (scene.shininess[idx] * 128.0)[:, None]
     # the headlight travels along the optical axis (MuJoCo: a directional light fixed in the eye frame)
     head_lambert = jnp.maximum(_rowdot(normal, camera_back), 0.0)
