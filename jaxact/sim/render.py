@@ -22,11 +22,12 @@ between two geoms. Measured: eager vs. jitted on the same CPU, 1 pixel of 3,072 
 bounds the difference (at most 0.5 % of pixels changed, at most 0.2 % of channels by more than one level);
 it prints the measured numbers on whatever backend runs it.
 
-Cost (XLA's count for the 35-geom SO-101 scene): about 90 elementwise ops per pixel per geom for the primary
-ray plus shading (3,150 per pixel; boxes ~50 each, spheres ~15), and another ~2,100 per pixel for one
-directional light's shadow ray. Per-geom terms are hoisted out of the (rays x geoms) fusions, which XLA
-reduces over the geom axis without materialising a (rays x geoms) array; images are traced in passes of
-``pixels_per_pass`` rays to bound memory under a large ``vmap``.
+Cost: per (ray, geom) the fused XLA code runs about 13 elementwise ops for a sphere, ~20-30 for a plane,
+cylinder or ellipsoid and ~45 for a box or capsule (a box: 3 divisions; primary and shadow rays alike); per
+pixel the shading adds a few hundred. Per-geom terms (camera and directional-light dependent) and per-ray
+inputs are computed into their own buffers first (``_materialise``), so the (rays x geoms) fusions neither
+recompute them nor materialise a (rays x geoms) array: XLA reduces over the geom axis inside the fusion.
+Images are traced in passes of ``pixels_per_pass`` rays to bound memory under a large ``vmap``.
 """
 
 from __future__ import annotations
