@@ -684,7 +684,7 @@ def render_camera(scene: RenderScene, geom_xpos, geom_xmat, cam_pos, cam_xmat, *
     override (e.g. a randomised ``mjx.Model.geom_rgba``), else the scene's colours; alpha 0 hides a geom
     (no pixel, no shadow), any other alpha draws it opaque. shadows: cast one shadow
     ray per pixel per light (about doubles the cost). pixels_per_pass: the image is traced in sequential
-    passes of this many pixels (``lax.map``), which bounds the working memory (about 340 bytes per pixel in
+    passes of this many pixels (``lax.map``), which bounds the working memory (about 230 bytes per ray in
     flight, times the vmapped worlds) without changing any pixel; None traces all pixels at once (passes
     count rays, i.e. supersampled pixels). supersample: s traces s x s rays per pixel and averages them
     (anti-aliased edges, s**2 times the cost). Pure; ``jit`` with height/width/shadows/pixels_per_pass/
