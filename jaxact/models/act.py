@@ -1,7 +1,7 @@
 """ACT (Action Chunking with Transformers) in Flax linen, numerically equal to LeRobot 0.6.1's ``ACTPolicy``.
 
-The forward pass follows LeRobot's ``modeling_act.py`` (see docs and ``/work/shared/specs/act_spec.md`` §2):
-a ResNet-18 with frozen BatchNorm shared across cameras (NHWC), DETR 2-D sine embeddings for image tokens, a
+The forward pass follows LeRobot's ``policies/act/modeling_act.py`` (checked against its outputs, see
+tests/models/test_lerobot_io.py): a ResNet-18 with frozen BatchNorm shared across cameras (NHWC), DETR 2-D sine embeddings for image tokens, a
 CVAE encoder over ``[cls, state, actions]`` masked by ``action_is_pad``, a post-norm transformer encoder and a
 decoder whose final LayerNorm is always applied, and an L1 + ``kl_weight`` * KL loss.
 
@@ -14,7 +14,7 @@ Batches and observations carry raw units (LeRobot keys); normalisation happens i
 (``{feature: {"mean": ..., "std": ...}}``, LeRobot's MEAN_STD with ``+1e-8``; images use ImageNet statistics by
 default, see :func:`act_norm_stats`). The pure entry points::
 
-    params, constants = init_act(rng, config)                     # or load_lerobot(path)
+    params, constants = init_act(rng, config)                     # or lerobot_io.read_lerobot(path)
     loss, metrics = act_loss(params, batch, rng, config, constants=constants, norm_stats=norm_stats)
     chunk = act_chunk(params, config, norm_stats, obs, constants=constants)    # (B, chunk_size, A) raw units
     policy = make_act_policy(config, params, constants, norm_stats)           # jaxact.models.policy.Policy
