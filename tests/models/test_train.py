@@ -209,7 +209,7 @@ def test_progress_bar_reports_rate_and_eta(tmp_path, capsys):
 
 def test_requested_logger_that_is_not_installed_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "wandb", None)  # import wandb -> ImportError
-    config = TrainConfig.bc_study(batch_size=4, steps=2, report_to=("wandb",))
+    config = TrainConfig.bc_study(batch_size=4, steps=2, report_to=("wandb",), early_stopping_patience=None)
     with pytest.raises(TrainConfigError, match="pip install wandb"):
         fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4), run_dir=tmp_path, progress=False)
     with pytest.raises(TrainConfigError, match="unknown \\['mlflow'\\]"):
