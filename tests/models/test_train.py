@@ -282,13 +282,24 @@ DATASET = str(Path(__file__).parents[1] / "fixtures" / "datasets" / "lerobot06_v
 def test_train_bc_example_end_to_end_and_resume(tmp_path):
     from jaxact.models.policy import Policy
 
-    argv = [DATASET, "--run-dir", str(tmp_path), "--tiny", "--batch-size", "4", "--image-size", "32", "32",
-            "--split", "1", "1", "1", "--eval-every", "2", "--save-every", "2", "--log-every", "1", "--no-progress"]
-    summary = run_example("train_bc", argv + ["--steps", "2"])
+    def argv(run_dir, steps):
+        return [DATASET, "--run-dir", str(run_dir), "--tiny", "--batch-size", "4", "--image-size", "32", "32",
+                "--split", "1", "1", "1", "--eval-every", "2", "--save-every", "2", "--log-every", "1",
+                "--no-progress", "--steps", str(steps)]
+
+    interrupted, straight = tmp_path / "interrupted", tmp_path / "straight"
+    summary = run_example("train_bc", argv(interrupted, 2))
     assert summary["steps"] == 2 and summary["best_step"] == 2
-    resumed = run_example("train_bc", argv + ["--steps", "4", "--resume"])  # continues the same run to step 4
+    resumed = run_example("train_bc", argv(interrupted, 4) + ["--resume"])  # continues the same run to step 4
     assert resumed["steps"] == 4
-    assert [r["step"] for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "train"] == [1, 2, 3, 4]
+    resumed_records = [r for r in read_metrics(interrupted / "metrics.jsonl") if r["split"] == "train"]
+    assert [r["step"] for r in resumed_records] == [1, 2, 3, 4]
+    # The same 4 steps without the interruption give the same numbers: the real Loader's position was restored.
+    uninterrupted = run_example("train_bc", argv(straight, 4))
+    straight_records = [r for r in read_metrics(straight / "metrics.jsonl") if r["split"] == "train"]
+    assert [r["loss"] for r in straight_records] == [r["loss"] for r in resumed_records]
+    assert uninterrupted["best_step"] == resumed["best_step"]
+    assert (straight / "policy" / "params.msgpack").read_bytes() == (interrupted / "policy" / "params.msgpack").read_bytes()
     policy = Policy.load(resumed["policy"])
     batch = SPEC.fake_batch(np.random.default_rng(0), 2)
     policy.reset()
