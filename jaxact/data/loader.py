@@ -62,6 +62,7 @@ __all__ = [
     "LoaderConfig",
     "epoch_permutation",
     "gather_action_chunks",
+    "prefault",
     "split_episodes",
 ]
 
@@ -106,6 +107,8 @@ def _anonymous_array(shape: tuple[int, ...]) -> np.ndarray:
     measured 549 frames/CPU-s at 480x640, against 520 shared and 484 with transparent huge pages advised.
     """
     nbytes = int(np.prod(shape))
+    if not hasattr(mmap, "MAP_PRIVATE"):  # Windows: no such flags; numpy's allocator instead
+        return np.zeros(shape, dtype=np.uint8)
     mapping = mmap.mmap(-1, max(nbytes, 1), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
     return np.frombuffer(mapping, dtype=np.uint8, count=nbytes).reshape(shape)
 
