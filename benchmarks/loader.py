@@ -18,6 +18,8 @@ records), 10 fps, 6-D state and action. Measured, all in this process, with the 
 - first pass: ``Loader`` construction until every frame of every camera is in its cache (one sequential decode
   per episode and camera, resized while decoding, parallel over (episode, camera) on the decode workers: the loader
   default), at native size and at ``--image-size``;
+- first pass, raw's threads: the same with raw's threading (as many decode workers as raw has Python threads,
+  FFmpeg's default threads in each decoder: ``LoaderConfig(decoder_threads=0)``);
 - cached: batches/s of batch 8, action horizon 100, both cameras, iterating (with prefetch) from the full cache;
 - norm_stats: seconds for ``loader.norm_stats`` (train-only state/action/image stats), after the first pass.
 
@@ -247,11 +249,12 @@ def main(argv=None) -> dict:
             return {**top, **{f"all_{key}": [round(run[key], 2) for run in runs]
                               for key in ("fps", "frames_per_cpu_s")}}
 
-        def config(image_size):
+        def config(image_size, raw_threads=False):
             return LoaderConfig(
                 batch_size=args.batch_size, action_horizon=args.action_horizon, image_size=image_size,
                 seed=0, repeat=True, prefetch=args.prefetch, num_batch_workers=args.batch_workers,
-                num_decode_workers=args.decode_workers, cache_budget_mb=1e9, cache_dir=args.cache_dir,
+                num_decode_workers=min(args.decode_workers, len(videos)) if raw_threads else args.decode_workers,
+                decoder_threads=0 if raw_threads else None, cache_budget_mb=1e9, cache_dir=args.cache_dir,
             )
 
         # The loader's per-decoder threads (jaxact.data.loader: max(1, CPUs // decode workers)).
@@ -260,6 +263,7 @@ def main(argv=None) -> dict:
         sizes = ([] if args.skip_native else [("native", None)]) + ([] if args.skip_resized else [("resized", args.image_size)])
         raw_runs, raw_same_runs, raw_1_runs = [], [], []
         first_runs = {name: [] for name, _ in sizes}
+        raw_thread_runs = {name: [] for name, _ in sizes}
         cached, stats_s = {}, {}
         # Interleaved repeats (best of each): on a shared machine the load changes between measurements.
         for repeat in range(args.repeats):
@@ -269,6 +273,10 @@ def main(argv=None) -> dict:
             if repeat == 0:
                 raw_1_runs.append(raw_decode(videos, 1))
             for name, size in sizes:
+                _log(f"repeat {repeat + 1}/{args.repeats}: loader first pass with raw's threads, {name}", clock)
+                loader, first = first_pass(ds, config(size, raw_threads=True))
+                loader.close()
+                raw_thread_runs[name].append(first)
                 _log(f"repeat {repeat + 1}/{args.repeats}: loader first pass, {name}", clock)
                 loader, first = first_pass(ds, config(size))
                 with loader:
@@ -283,13 +291,14 @@ def main(argv=None) -> dict:
         raw, raw_same, raw_1 = best(raw_runs), best(raw_same_runs), best(raw_1_runs)
         results = {
             name: {"image_size": list(size) if size else None, "first_pass": best(first_runs[name]),
+                   "first_pass_raw_threads": best(raw_thread_runs[name]),
                    "cached": cached[name], **({"norm_stats_s": stats_s[name]} if name in stats_s else {})}
             for name, size in sizes
         }
 
-        def per_cpu_ratio(name, reference_runs):
+        def per_cpu_ratio(name, reference_runs, runs=first_runs):
             return float(np.median([f["frames_per_cpu_s"] / r["frames_per_cpu_s"]
-                                    for f, r in zip(first_runs[name], reference_runs)]))
+                                    for f, r in zip(runs[name], reference_runs)]))
 
         report = {
             "benchmark": "loader",
@@ -322,6 +331,10 @@ def main(argv=None) -> dict:
                    results[name]["first_pass"]["fps"] / raw_same["fps"] for name in results},
                 **{f"{name}_first_pass_over_raw_same_threads_per_cpu_s": per_cpu_ratio(name, raw_same_runs)
                    for name in results},
+                **{f"{name}_first_pass_raw_threads_over_raw_wall":
+                   results[name]["first_pass_raw_threads"]["fps"] / raw["fps"] for name in results},
+                **{f"{name}_first_pass_raw_threads_over_raw_per_cpu_s":
+                   per_cpu_ratio(name, raw_runs, raw_thread_runs) for name in results},
             },
             "goals": {
                 "first_pass_over_raw_min": 0.8,
@@ -334,7 +347,8 @@ def main(argv=None) -> dict:
             print(
                 f"{name:8s} raw {raw['fps']:7.1f} fps ({raw['frames_per_cpu_s']:6.1f}/cpu-s) | same threads "
                 f"{raw_same['fps']:7.1f} fps ({raw_same['frames_per_cpu_s']:6.1f}/cpu-s) | first pass "
-                f"{first['fps']:7.1f} fps ({first['frames_per_cpu_s']:6.1f}/cpu-s) | cached "
+                f"{first['fps']:7.1f} fps ({first['frames_per_cpu_s']:6.1f}/cpu-s), raw's threads "
+                f"{results[name]['first_pass_raw_threads']['fps']:7.1f} fps | cached "
                 f"{cached_run['batches_per_s']:7.1f} batches/s of {args.batch_size} at "
                 f"{cached_run['image_shapes'][ds.camera_keys[0]][1:3]}",
                 file=sys.stderr,

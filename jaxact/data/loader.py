@@ -128,6 +128,9 @@ class LoaderConfig:
     repeat: True makes iteration endless, crossing epoch boundaries (step-based training).
     prefetch: batches assembled ahead of the consumer. num_batch_workers: threads assembling them.
     num_decode_workers: threads decoding (episode, camera) pairs into the cache (None: the CPUs available).
+    decoder_threads: FFmpeg threads inside each decoder (and its swscale); None: ``max(1, CPUs // decode
+        workers)``, so the workers fill the cores without oversubscribing them; 0: FFmpeg's default (libdav1d
+        about 1.5 threads per core in every decoder), as PyAV and LeRobot decode.
     cache_budget_mb: the most RAM the frame cache may take (ignored when cache_dir is set).
     cache_dir: None keeps the cache in RAM; a folder holds one memory-mapped uint8 file per camera instead
         (removed at ``close``).
@@ -143,6 +146,7 @@ class LoaderConfig:
     prefetch: int = 4
     num_batch_workers: int = 2
     num_decode_workers: int | None = None
+    decoder_threads: int | None = None
     cache_budget_mb: float = 8192.0
     cache_dir: str | None = None
 
@@ -157,6 +161,14 @@ class LoaderConfig:
         positive_int("num_batch_workers", self.num_batch_workers)
         if self.num_decode_workers is not None:
             positive_int("num_decode_workers", self.num_decode_workers)
+        if self.decoder_threads is not None and (
+            isinstance(self.decoder_threads, bool) or not isinstance(self.decoder_threads, (int, np.integer))
+            or self.decoder_threads < 0
+        ):
+            raise ValueError(
+                f"LoaderConfig.decoder_threads must be None (auto), 0 (FFmpeg's default) or a positive int, "
+                f"got {self.decoder_threads!r}"
+            )
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"LoaderConfig.seed must be a non-negative int, got {self.seed!r}")
         if self.image_size is not None:
@@ -484,10 +496,14 @@ class Loader:
         self._cameras_done = np.zeros(num_episodes, dtype=np.int64)
         self._decode_error: BaseException | None = None
         self._decode_futures: list[Future] = []
+        self._decoder_threads: int | None = None
         if not self.camera_keys:
             return
         num_workers = min(self.config.num_decode_workers or available_cpus(), num_episodes * len(self.camera_keys))
-        self._decoder_threads = max(1, available_cpus() // num_workers)
+        threads = self.config.decoder_threads
+        # None for the reader means FFmpeg's default threading.
+        self._decoder_threads = (max(1, available_cpus() // num_workers) if threads is None
+                                 else None if threads == 0 else int(threads))
         self._decode_pool = _WorkerPool(num_workers, "jaxact-decode")
         for position in range(num_episodes):
             for key in self.camera_keys:

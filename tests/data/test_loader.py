@@ -406,6 +406,19 @@ def test_cache_fill_uses_decode_episode_frames_with_threads_that_fill_the_cores(
             np.testing.assert_array_equal(batch[key][row], ds.frames(episode, key)[frame])
 
 
+@pytest.mark.parametrize("decoder_threads, expected", [(0, None), (3, 3)])
+def test_decoder_threads_can_be_ffmpegs_default_or_fixed(decoder_threads, expected):
+    ds = IntoArrayDataset()
+    config = LoaderConfig(batch_size=4, num_decode_workers=2, decoder_threads=decoder_threads)
+    with Loader(ds, config) as loader:
+        loader.wait_until_cached()
+    assert set(ds.threads_seen) == {expected}
+    assert LoaderConfig(**config.to_dict()) == config
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="decoder_threads must be None"):
+            LoaderConfig(decoder_threads=bad)
+
+
 def test_prefault_keeps_the_contents_of_any_slice():
     cache = _anonymous_array((5, 7, 9, 3))
     assert cache.flags.writeable and not cache.any() and cache.ctypes.data % mmap.PAGESIZE == 0
