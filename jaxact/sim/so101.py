@@ -50,6 +50,8 @@ JOINT_UPPER_RAD = np.array([JOINT_RANGES_RAD[n][1] for n in JOINT_NAMES], np.flo
 SERVO_KP = 998.22  # N m / rad
 SERVO_KV = 2.731  # N m s / rad
 SERVO_FORCE_LIMIT = 2.94  # N m
+# LeRobot writes Max_Torque_Limit=500 (50%) to the gripper servo at connect; the sim's gripper has the same cap.
+GRIPPER_FORCE_LIMIT = 0.5 * SERVO_FORCE_LIMIT
 JOINT_DAMPING = 0.60
 JOINT_FRICTIONLOSS = 0.052
 JOINT_ARMATURE = 0.028
@@ -323,7 +325,8 @@ def scene_xml() -> str:
 
   <actuator>
     {"".join(f'<position name="{n}" joint="{n}" class="servo" ctrlrange="{JOINT_RANGES_RAD[n][0]} '
-             f'{JOINT_RANGES_RAD[n][1]}"/>' for n in JOINT_NAMES)}
+             f'{JOINT_RANGES_RAD[n][1]}"' + (f' forcerange="{-GRIPPER_FORCE_LIMIT} {GRIPPER_FORCE_LIMIT}"'
+                                              if n == "gripper" else "") + '/>' for n in JOINT_NAMES)}
   </actuator>
 
   <keyframe>
