@@ -213,12 +213,18 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--episodes", type=int, default=50, help="episodes to write")
     collect.add_argument("--condition", choices=CONDITIONS, default="in_distribution", help="scene randomisation")
     collect.add_argument("--seed", type=int, default=0, help="episode i starts from fold_in(PRNGKey(seed), i)")
-    collect.add_argument("--batch-size", type=int, default=None, help="worlds simulated at once (default min(16, episodes))")
-    collect.add_argument("--image-size", type=parse_size, default=default_size, help="both cameras, HEIGHTxWIDTH pixels")
-    collect.add_argument("--top-size", type=parse_size, default=None, help="top camera HEIGHTxWIDTH (overrides --image-size)")
-    collect.add_argument("--wrist-size", type=parse_size, default=None, help="wrist camera HEIGHTxWIDTH (overrides --image-size)")
-    collect.add_argument("--episode-steps", type=int, default=env_defaults.episode_steps, help="control steps per episode (at --control-hz)")
-    collect.add_argument("--control-hz", type=float, default=env_defaults.control_hz, help="control and dataset rate in Hz")
+    collect.add_argument("--batch-size", type=int, default=None,
+                         help="worlds simulated at once (default min(16, episodes))")
+    collect.add_argument("--image-size", type=parse_size, default=default_size,
+                         help="both cameras, HEIGHTxWIDTH pixels")
+    collect.add_argument("--top-size", type=parse_size, default=None,
+                         help="top camera HEIGHTxWIDTH (overrides --image-size)")
+    collect.add_argument("--wrist-size", type=parse_size, default=None,
+                         help="wrist camera HEIGHTxWIDTH (overrides --image-size)")
+    collect.add_argument("--episode-steps", type=int, default=env_defaults.episode_steps,
+                         help="control steps per episode (at --control-hz)")
+    collect.add_argument("--control-hz", type=float, default=env_defaults.control_hz,
+                         help="control and dataset rate in Hz")
     collect.add_argument("--task", default=DEFAULT_TASK, help="task string stored with every frame")
     collect.add_argument("--codec", default="libsvtav1", choices=("libsvtav1", "h264", "hevc"), help="video codec")
     collect.add_argument("--keep-failed", action="store_true", help="also write episodes the expert did not complete")
@@ -240,14 +246,19 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--model", choices=("act", "bc"), default="act", help="policy type")
     train.add_argument("--steps", type=int, default=None, help="optimizer updates (preset: ACT 100000, BC 50000)")
     train.add_argument("--batch-size", type=int, default=None, help="samples per update (preset: ACT 8, BC 32)")
-    train.add_argument("--lr", type=float, default=None, help="learning rate (preset 1e-5; also the backbone's unless --backbone-lr)")
+    train.add_argument("--lr", type=float, default=None,
+                       help="learning rate (preset 1e-5; also the backbone's unless --backbone-lr)")
     train.add_argument("--backbone-lr", type=float, default=None, help="learning rate of the ResNet-18 backbone")
     train.add_argument("--seed", type=int, default=None, help="init / dropout / VAE noise seed (preset 1000)")
     train.add_argument("--eval-every", type=int, default=None, help="validate every N steps (preset: ACT 5000, BC 500)")
-    train.add_argument("--save-every", type=int, default=None, help="checkpoint every N steps (preset: ACT 20000, BC 500)")
-    train.add_argument("--log-every", type=int, default=None, help="write train metrics every N steps (preset: ACT 200, BC 100)")
-    train.add_argument("--chunk-size", type=int, default=None, help="actions predicted per call (ACT default 100, BC 1)")
-    train.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (default: chunk size)")
+    train.add_argument("--save-every", type=int, default=None,
+                       help="checkpoint every N steps (preset: ACT 20000, BC 500)")
+    train.add_argument("--log-every", type=int, default=None,
+                       help="write train metrics every N steps (preset: ACT 200, BC 100)")
+    train.add_argument("--chunk-size", type=int, default=None,
+                       help="actions predicted per call (ACT default 100, BC 1)")
+    train.add_argument("--n-action-steps", type=int, default=None,
+                       help="actions executed per chunk (default: chunk size)")
     train.add_argument("--dim-model", type=int, default=None, help="ACT transformer width (default 512)")
     train.add_argument("--image-size", type=parse_size, default=None,
                        help="resize frames to HEIGHTxWIDTH pixels for training (default: native size)")
@@ -255,7 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="TRAIN,VAL,TEST fractions (sum 1) or episode counts")
     train.add_argument("--split-seed", type=int, default=0, help="seed of the episode split and the sample order")
     train.add_argument("--backbone-weights", type=Path, default=None,
-                       help="local torchvision resnet18 .pth/.safetensors to start the backbone from (nothing is downloaded)")
+                       help="local torchvision resnet18 .pth/.safetensors to start the backbone from (nothing is "
+                            "downloaded)")
     train.add_argument("--model-set", action="append", default=[], metavar="FIELD=VALUE",
                        help="any ACTConfig / BCConfig field, e.g. n_encoder_layers=2 (JSON values; repeatable)")
     train.add_argument("--train-set", action="append", default=[], metavar="FIELD=VALUE",
@@ -270,18 +282,22 @@ def build_parser() -> argparse.ArgumentParser:
                     "pick / place / full success rates with Wilson 95% intervals, the per-episode table, and "
                     "with --out summary.json, episodes.csv and mp4s of the first episodes.")
     evaluate.add_argument("policy", help="'expert' (the scripted expert), a training run folder (its policy/ or "
-                                         "best checkpoint), a saved policy folder, or a LeRobot pretrained_model folder")
+                                         "best checkpoint), a saved policy folder, or a LeRobot "
+                                         "pretrained_model folder")
     evaluate.add_argument("--condition", choices=CONDITIONS, default="in_distribution", help="scene randomisation")
     evaluate.add_argument("--episodes", type=int, default=50, help="episodes to roll out")
     evaluate.add_argument("--seed", type=int, default=1, help="episode i starts from fold_in(PRNGKey(seed), i)")
     evaluate.add_argument("--batch-size", type=int, default=None, help="worlds per rollout (default min(64, episodes))")
-    evaluate.add_argument("--episode-steps", type=int, default=env_defaults.episode_steps, help="control steps per episode")
-    evaluate.add_argument("--control-hz", type=float, default=env_defaults.control_hz, help="control rate in Hz (must match the training data)")
+    evaluate.add_argument("--episode-steps", type=int, default=env_defaults.episode_steps,
+                          help="control steps per episode")
+    evaluate.add_argument("--control-hz", type=float, default=env_defaults.control_hz,
+                          help="control rate in Hz (must match the training data)")
     evaluate.add_argument("--image-size", type=parse_size, default=None,
                           help=f"camera HEIGHTxWIDTH pixels (default: ACT's training size, else {default_size})")
     evaluate.add_argument("--n-action-steps", type=int, default=None, help="override the policy's actions per chunk")
     evaluate.add_argument("--temporal-ensemble-coeff", type=float, default=None,
-                          help="ACT's temporal ensembling with this coefficient, predicting every step (the paper: 0.01)")
+                          help="ACT's temporal ensembling with this coefficient, predicting every step (the paper: "
+                               "0.01)")
     evaluate.add_argument("--ema-alpha", type=float, default=None,
                           help="EMA smoothing of executed actions, a = alpha * new + (1 - alpha) * previous (BC: 0.5)")
     evaluate.add_argument("--out", type=Path, default=None, help="folder for summary.json, episodes.csv and videos")
