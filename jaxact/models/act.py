@@ -308,6 +308,15 @@ def _layer_norm(name: str, dtype) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=LAYER_NORM_EPS, use_fast_variance=False, dtype=dtype, name=name)
 
 
+def _use_cudnn_attention(dtype, head_dim: int) -> bool:
+    """cuDNN flash attention applies: a GPU backend, 16-bit compute, head_dim a multiple of 8 up to 128.
+
+    float32 (the LeRobot parity mode) and CPU keep the explicit softmax(q k^T) v path.
+    """
+    return (jax.default_backend() == "gpu" and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+            and head_dim % 8 == 0 and head_dim <= 128)
+
+
 class MultiheadAttention(nn.Module):
     """torch ``nn.MultiheadAttention`` (batch-first here): separate q/k/v inputs, softmax(q k^T / sqrt(d)) v.
 
@@ -336,13 +345,18 @@ class MultiheadAttention(nn.Module):
         k = proj("key")(key)
         v = proj("value")(value)
         q = q * jnp.asarray(1.0 / math.sqrt(head_dim), q.dtype)
-        scores = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32)
-        if key_mask is not None:
-            scores = jnp.where(key_mask[:, None, None, :], scores, -jnp.inf)
-        probs = jax.nn.softmax(scores, axis=-1).astype(self.dtype)
-        if self.dropout > 0.0 and not deterministic:
-            probs = nn.Dropout(self.dropout)(probs, deterministic=False)
-        out = jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+        if (self.dropout == 0.0 or deterministic) and _use_cudnn_attention(q.dtype, head_dim):
+            # No dropout on the probabilities: cuDNN's fused (flash) attention, softmax statistics in float32.
+            mask = None if key_mask is None else key_mask[:, None, None, :]
+            out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
+        else:
+            scores = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32)
+            if key_mask is not None:
+                scores = jnp.where(key_mask[:, None, None, :], scores, -jnp.inf)
+            probs = jax.nn.softmax(scores, axis=-1).astype(self.dtype)
+            if self.dropout > 0.0 and not deterministic:
+                probs = nn.Dropout(self.dropout)(probs, deterministic=False)
+            out = jnp.einsum("bhqk,bkhd->bqhd", probs, v)
         # (H, hd, D) kernel holding a torch (D, D) out_proj weight: xavier, or torch's Linear default U(+-1/sqrt(D)).
         out_init = _xavier_uniform(self.dim, self.dim) if self.xavier_out else _uniform(1.0 / math.sqrt(self.dim))
         return nn.DenseGeneral(self.dim, axis=(-2, -1), kernel_init=out_init, bias_init=nn.initializers.zeros,

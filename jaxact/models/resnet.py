@@ -37,6 +37,8 @@ __all__ = [
     "FrozenBatchNorm",
     "BasicBlock",
     "ResNet18",
+    "conv_frozen_bn",
+    "max_pool_3x3_s2",
     "RESNET18_STAGES",
     "init_resnet18",
     "torchvision_to_flax",
@@ -62,29 +64,97 @@ class FrozenBatchNorm(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        channels = x.shape[-1]
+    def affine(self, channels: int) -> tuple[jax.Array, jax.Array]:
+        """(scale, shift), (channels,) float32: ``y = x * scale + shift``, in torch's op order."""
         init = {"weight": jnp.ones, "bias": jnp.zeros, "running_mean": jnp.zeros, "running_var": jnp.ones}
         buffers = {name: self.variable(CONSTANTS, name, init[name], (channels,), jnp.float32).value.astype(jnp.float32)
                    for name in _BN_BUFFERS}
-        # Same op order as torch, in float32, then cast to the compute dtype.
         scale = buffers["weight"] * jax.lax.rsqrt(buffers["running_var"] + self.eps)
         shift = buffers["bias"] - buffers["running_mean"] * scale
+        return scale, shift
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        scale, shift = self.affine(x.shape[-1])
         return x * scale.astype(self.dtype) + shift.astype(self.dtype)
 
 
-def _conv(features: int, kernel: int, stride: int, padding: int, name: str, dtype: Any, param_dtype: Any) -> nn.Conv:
-    return nn.Conv(
-        features,
-        (kernel, kernel),
-        strides=(stride, stride),
-        padding=((padding, padding), (padding, padding)),
-        use_bias=False,
-        kernel_init=_conv_init,
-        dtype=dtype,
-        param_dtype=param_dtype,
-        name=name,
-    )
+def conv_frozen_bn(x: jax.Array, features: int, kernel: int, stride: int, padding: int, conv_name: str,
+                   bn_name: str, dtype: Any = jnp.float32, param_dtype: Any = jnp.float32) -> jax.Array:
+    """A bias-free conv then a :class:`FrozenBatchNorm`, with the BN folded into the conv at trace time.
+
+    Call it inside a compact ``__call__``: it declares the submodules ``conv_name`` (the kernel, at
+    ``conv_name/kernel`` as ``nn.Conv`` has it, ``(kh, kw, in, out)``, trainable) and ``bn_name`` (the frozen
+    buffers in ``"constants"``), so the variables keep the unfolded torchvision layout.
+    ``conv(x, W) * scale + shift == conv(x, W * scale) + shift`` per output channel: the conv runs on the kernel
+    scaled in float32 (then cast to ``dtype``) and the shift becomes its bias, which XLA fuses with the following
+    ReLU / residual add, so there is no separate BN pass over the activation. Gradients flow through the fold.
+    """
+    weights = _ConvKernel(features, kernel, param_dtype, name=conv_name)(x.shape[-1])
+    scale, shift = FrozenBatchNorm(dtype=dtype, name=bn_name).affine(features)
+    folded = (weights.astype(jnp.float32) * scale).astype(dtype)
+    y = jax.lax.conv_general_dilated(
+        x.astype(dtype), folded, window_strides=(stride, stride), padding=((padding, padding), (padding, padding)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y + shift.astype(dtype)
+
+
+class _ConvKernel(nn.Module):
+    """Holds one conv kernel at ``<name>/kernel`` (the path ``nn.Conv`` uses) and returns it."""
+
+    features: int
+    kernel: int
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, in_features: int) -> jax.Array:
+        return self.param("kernel", _conv_init, (self.kernel, self.kernel, in_features, self.features),
+                          self.param_dtype)
+
+
+def _max_pool_views(x: jax.Array):
+    """The 9 strided (N, Ho, Wo, C) views of a 3x3 / stride-2 / pad-1 window over x, in torch's scan order."""
+    n, h, w, c = x.shape
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    views = [jax.lax.slice(padded, (0, di, dj, 0), (n, di + 2 * (ho - 1) + 1, dj + 2 * (wo - 1) + 1, c),
+                           (1, 2, 2, 1)) for di in range(3) for dj in range(3)]
+    return padded.shape, views
+
+
+@jax.custom_vjp
+def max_pool_3x3_s2(x: jax.Array) -> jax.Array:
+    """torch's ``MaxPool2d(3, stride=2, padding=1)`` on NHWC: (N, H, W, C) -> (N, ceil(H/2), ceil(W/2), C).
+
+    Forward as ``nn.max_pool``. The backward gives each window's gradient to its first maximum in scan order (as
+    torch does) through strided pads that XLA fuses into elementwise kernels, instead of XLA's select-and-scatter.
+    """
+    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1),
+                                 ((0, 0), (1, 1), (1, 1), (0, 0)))
+
+
+def _max_pool_fwd(x):
+    y = max_pool_3x3_s2(x)
+    return y, (x, y)
+
+
+def _max_pool_bwd(residuals, g):
+    x, y = residuals
+    padded_shape, views = _max_pool_views(x)
+    first = jnp.full(y.shape, 8, jnp.int8)  # index of the first view equal to the max
+    for index in range(7, -1, -1):
+        first = jnp.where(views[index] == y, jnp.int8(index), first)
+    _, hp, wp, _ = padded_shape
+    _, ho, wo, _ = y.shape
+    grad = jnp.zeros(padded_shape, g.dtype)
+    for index in range(9):
+        di, dj = divmod(index, 3)
+        picked = jnp.where(first == index, g, jnp.zeros((), g.dtype))
+        grad = grad + jax.lax.pad(picked, jnp.zeros((), g.dtype), (
+            (0, 0, 0), (di, hp - di - 2 * (ho - 1) - 1, 1), (dj, wp - dj - 2 * (wo - 1) - 1, 1), (0, 0, 0)))
+    return (grad[:, 1:-1, 1:-1, :],)
+
+
+max_pool_3x3_s2.defvjp(_max_pool_fwd, _max_pool_bwd)
 
 
 class BasicBlock(nn.Module):
@@ -99,13 +169,11 @@ class BasicBlock(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         conv = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        y = _conv(self.features, 3, self.stride, 1, "conv1", **conv)(x)
-        y = nn.relu(FrozenBatchNorm(dtype=self.dtype, name="bn1")(y))
-        y = _conv(self.features, 3, 1, 1, "conv2", **conv)(y)
-        y = FrozenBatchNorm(dtype=self.dtype, name="bn2")(y)
+        y = conv_frozen_bn(x, self.features, 3, self.stride, 1, "conv1", "bn1", **conv)
+        y = nn.relu(y)
+        y = conv_frozen_bn(y, self.features, 3, 1, 1, "conv2", "bn2", **conv)
         if self.downsample:
-            x = _conv(self.features, 1, self.stride, 0, "downsample_conv", **conv)(x)
-            x = FrozenBatchNorm(dtype=self.dtype, name="downsample_bn")(x)
+            x = conv_frozen_bn(x, self.features, 1, self.stride, 0, "downsample_conv", "downsample_bn", **conv)
         return nn.relu(y + x)
 
 
@@ -123,9 +191,9 @@ class ResNet18(nn.Module):
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"ResNet18 expects (N, H, W, 3) images, got shape {images.shape}")
         x = images.astype(self.dtype)
-        x = _conv(64, 7, 2, 3, "conv1", self.dtype, self.param_dtype)(x)
-        x = nn.relu(FrozenBatchNorm(dtype=self.dtype, name="bn1")(x))
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        x = conv_frozen_bn(x, 64, 7, 2, 3, "conv1", "bn1", self.dtype, self.param_dtype)
+        x = nn.relu(x)
+        x = max_pool_3x3_s2(x)
         in_features = 64
         for stage, features, stride in RESNET18_STAGES:
             for index in range(2):
