@@ -203,6 +203,54 @@ def test_frozen_bn_stats_are_constants_not_params():
     assert set(bn.init(jax.random.key(0), x)) == {resnet.CONSTANTS}  # no trainable parameters at all
 
 
+def test_folded_conv_bn_equals_conv_then_frozen_bn_and_keeps_the_layout():
+    import flax.linen as nn
+
+    class Folded(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return resnet.conv_frozen_bn(x, 5, 3, 2, 1, "conv", "bn")
+
+    x = jax.random.normal(jax.random.key(0), (2, 9, 7, 4))
+    variables = Folded().init(jax.random.key(1), x)
+    assert variables["params"]["conv"]["kernel"].shape == (3, 3, 4, 5)
+    assert set(variables[resnet.CONSTANTS]["bn"]) == {"weight", "bias", "running_mean", "running_var"}
+    rng = np.random.default_rng(2)
+    stats = {"weight": rng.normal(1, 0.5, 5), "bias": rng.normal(0, 1, 5), "running_mean": rng.normal(0, 1, 5),
+             "running_var": rng.uniform(0.2, 3, 5)}
+    stats = {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()}
+    kernel = variables["params"]["conv"]["kernel"]
+    got, grad = jax.value_and_grad(
+        lambda k: jnp.sum(jnp.sin(Folded().apply({"params": {"conv": {"kernel": k}}, resnet.CONSTANTS: {"bn": stats}}, x))))(kernel)
+
+    def unfolded(k):
+        y = jax.lax.conv_general_dilated(x, k, (2, 2), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                         precision="highest")
+        return jnp.sum(jnp.sin(resnet.FrozenBatchNorm().apply({resnet.CONSTANTS: stats}, y)))
+
+    want, want_grad = jax.value_and_grad(unfolded)(kernel)
+    np.testing.assert_allclose(got, want, rtol=1e-4)
+    np.testing.assert_allclose(grad, want_grad, rtol=1e-4, atol=1e-4 * float(jnp.abs(want_grad).max()))
+
+
+def test_max_pool_backward_gives_each_window_gradient_to_its_first_maximum():
+    import flax.linen as nn
+
+    # Integer-valued input: many ties inside windows; odd and even sizes.
+    for shape in ((2, 9, 11, 3), (1, 10, 8, 2)):
+        x = jnp.round(2 * jax.random.normal(jax.random.key(shape[1]), shape))
+        reference = lambda z: nn.max_pool(z, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))  # noqa: E731
+        y = resnet.max_pool_3x3_s2(x)
+        np.testing.assert_array_equal(y, reference(x))
+        weights = jax.random.normal(jax.random.key(7), y.shape)
+        grad = jax.grad(lambda z: jnp.sum(resnet.max_pool_3x3_s2(z) * weights))(x)
+        want = jax.grad(lambda z: jnp.sum(reference(z) * weights))(x)
+        np.testing.assert_allclose(grad, want, atol=1e-6)
+    # One window, all equal: the whole gradient goes to its first (top-left) element.
+    grad = jax.grad(lambda z: resnet.max_pool_3x3_s2(z)[0, 0, 0, 0])(jnp.ones((1, 2, 2, 1)))
+    np.testing.assert_array_equal(grad[0, :, :, 0], [[1.0, 0.0], [0.0, 0.0]])
+
+
 def test_load_torchvision_pth_and_safetensors(tmp_path):
     state_dict = _torchvision_state_dict(seed=3)
     pth = tmp_path / "resnet18-test.pth"
