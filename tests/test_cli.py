@@ -2,7 +2,8 @@
 
 One module fixture runs the quickstart's pipeline (collect -> train ACT -> evaluate ACT and the expert); the CLI
 tests then collect and evaluate the expert with the same sizes, so ``jaxact.sim.evaluate``'s in-process cache of
-compiled rollouts serves them, and evaluate the saved ACT run again from disk.
+compiled rollouts serves them (MJX compiles slowly on CPU); ``eval`` of the saved ACT run is checked for what it
+hands to ``evaluate``.
 """
 
 from __future__ import annotations
@@ -182,18 +183,33 @@ def test_train_subcommand_trains_bc_and_exports_a_loadable_policy(quickstart_run
         load_policy(tmp_path)
 
 
-def test_eval_subcommand_reproduces_the_quickstart_numbers_from_the_saved_run(quickstart_run, tmp_path, capsys):
+def test_eval_subcommand_loads_the_saved_run_and_renders_at_its_training_size(quickstart_run, tmp_path, capsys,
+                                                                              monkeypatch):
+    import jaxact.sim
+    from jaxact.sim import EvalResult
+
     _, out_dir, report = quickstart_run
-    eval_dir = tmp_path / "eval"
-    assert main(["eval", str(out_dir / "train"), "--episodes", "2", "--batch-size", "2", "--seed", "1",
-                 "--out", str(eval_dir), "--videos", "2", "--quiet", "--table"]) == 0
+    calls = []
+
+    def recording_evaluate(policy, **kwargs):  # the rollout itself is jaxact.sim.evaluate's (tested there)
+        calls.append((policy, kwargs))
+        rates = report["rates"]["ACT (quickstart)"]
+        return EvalResult(pick=rates["pick"], place=rates["place"], full=rates["full"], episodes=[], summary={},
+                          files={"summary": str(tmp_path / "summary.json")})
+
+    monkeypatch.setattr(jaxact.sim, "evaluate", recording_evaluate)
+    assert main(["eval", str(out_dir / "train"), "--condition", "lighting", "--episodes", "3", "--batch-size", "3",
+                 "--seed", "7", "--out", str(tmp_path), "--temporal-ensemble-coeff", "0.01", "--quiet"]) == 0
+    (policy, kwargs), = calls
+    saved = load_policy(out_dir / "train" / "policy")
+    assert policy.model_type == "act" and policy.model_config == saved.model_config
+    assert policy.execution.temporal_ensemble_coeff == 0.01 and policy.execution.n_action_steps == 1
+    assert kwargs["env_config"].top_size_hw == MICRO_SIZE and kwargs["env_config"].wrist_size_hw == MICRO_SIZE
+    assert kwargs["env_config"].render
+    assert (kwargs["condition"], kwargs["num_episodes"], kwargs["batch_size"], kwargs["seed"]) == ("lighting", 3, 3, 7)
+    assert kwargs["out_dir"] == tmp_path
     printed = capsys.readouterr().out
-    summary = json.loads((eval_dir / "summary.json").read_text())
-    act = report["rates"]["ACT (quickstart)"]
-    for subtask in ("pick", "place", "full"):
-        assert summary[subtask]["rate"] == act[subtask]["rate"]
-    assert summary["image_sizes"]["top"] == list(MICRO_SIZE)  # the ACT's training size, found in its config
-    assert "episode_index" in printed and "(95% CI)" in printed and str(eval_dir / "summary.json") in printed
+    assert "(95% CI)" in printed and f"wrote {tmp_path / 'summary.json'}" in printed
 
 
 def test_eval_subcommand_scores_the_scripted_expert_as_the_quickstart_did(quickstart_run, tmp_path, capsys):
