@@ -86,7 +86,8 @@ def cpu_throughput(replay, render: bool, height: int, width: int, min_steps: int
         try:
             renderer = mujoco.Renderer(model, height=height, width=width)
         except Exception as err:  # no OpenGL context on this machine
-            return {"benchmark": "sim", "backend": "mujoco_cpu", "render": True, "error": f"{type(err).__name__}: {err}"}
+            return {"benchmark": "sim", "backend": "mujoco_cpu", "render": True,
+                    "error": f"{type(err).__name__}: {err}"}
     controls = so101.lerobot_to_radians(actions_lerobot.astype(np.float64))
     steps = 0
     start = time.perf_counter()
@@ -170,7 +171,8 @@ def main(argv=None):
     for render in ([False] if args.physics_only else [False, True]):
         cpu[render] = cpu_throughput(replay, render, args.height, args.width, args.cpu_steps)
         _line(cpu[render])
-    summary = {"benchmark": "sim_summary", "best_mjx_physics": best[False], "cpu_physics": cpu[False]["env_steps_per_s"],
+    summary = {"benchmark": "sim_summary", "best_mjx_physics": best[False],
+               "cpu_physics": cpu[False]["env_steps_per_s"],
                "speedup_physics": best[False] / cpu[False]["env_steps_per_s"]}
     if not args.physics_only:
         summary["best_mjx_render"] = best[True]

@@ -6,7 +6,8 @@
     result["summary"]                                      # JSON-able summary
 
 A policy is anything with ``initial_state(batch_size)`` and a pure ``step(params, state, obs) -> (action,
-state)`` over batched observations (``jaxact.models.policy.Policy``, ``ScriptedExpert``, ``RandomPolicy``). The policy's inference runs inside the same jitted loop as the physics and the renderer
+state)`` over batched observations (``jaxact.models.policy.Policy``, ``ScriptedExpert``, ``RandomPolicy``).
+The policy's inference runs inside the same jitted loop as the physics and the renderer
 (ACT's queue or temporal ensembling, BC's EMA are part of its state). Policies see the dataset's keys only;
 the simulator's ``privileged.*`` truth goes only to a policy with ``uses_privileged_obs = True``.
 

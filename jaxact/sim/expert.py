@@ -217,14 +217,3 @@ class ScriptedExpert:
         time_s = jnp.minimum(time_s, self.duration_s)
         action = so101.radians_to_lerobot(self.targets_at(plan_rad, time_s))
         return action, {"step": state["step"] + 1, "plan_rad": plan_rad}
-
-    # Object API, like jaxact.models.policy's.
-    def reset(self, batch_size: int = 1) -> None:
-        object.__setattr__(self, "_object_state", self.initial_state(batch_size))
-
-    def select_action(self, obs: dict[str, jax.Array]) -> jax.Array:
-        if not hasattr(self, "_object_state"):
-            self.reset(int(np.shape(obs[OBS_STATE])[0]))
-        action, state = self.step(None, self._object_state, obs)
-        object.__setattr__(self, "_object_state", state)
-        return action

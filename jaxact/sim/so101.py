@@ -77,9 +77,10 @@ HIDDEN_Z_M = -0.5  # distractors live below the table (invisible) unless the con
 # Tool centre point in the gripper body frame: between the pads, about 2 cm from the fixed jaw (x = +0.012).
 TCP_IN_GRIPPER_M = (0.012, 0.0, -0.088)
 
-# Home / rest pose in radians (arm folded back and up, gripper clear of the table and of the top camera's view
-# of the workspace) and the same in LeRobot units.
-HOME_QPOS_RAD = np.array([0.0, -1.6, 1.5, 0.6, 0.0, 0.0], np.float32)
+# Home / rest pose in radians: arm folded, gripper pointing forward-down 7 cm above the table, rolled -90 deg so the
+# wrist-camera mount is on top; seen from the top camera everything stays within 2.5 cm of y = 0, clear of the
+# cube's and the bowl's ranges. The same pose in LeRobot units is HOME_LEROBOT.
+HOME_QPOS_RAD = np.array([0.0, -1.6, 1.5, 0.6, -math.pi / 2, 0.0], np.float32)
 
 # Cameras.
 TOP_CAMERA_POS_M = (0.18, 0.0, 0.55)

@@ -49,9 +49,12 @@ def test_scene_has_the_so101_chain_servos_and_objects():
     names = [m.joint(i).name for i in range(6)]
     assert names == list(SO101_JOINT_NAMES)
     # joint anchors / axes at q = 0 (world frame), as measured on the SO-101 model
-    expected = {"shoulder_pan": ((0.0388, 0, 0.0624), (0, 0, -1)), "shoulder_lift": ((0.0692, -0.0183, 0.1166), (0, 1, 0)),
-                "elbow_flex": ((0.0972, -0.0183, 0.2292), (0, 1, 0)), "wrist_flex": ((0.2321, -0.0183, 0.2344), (0, 1, 0)),
-                "wrist_roll": ((0.2932, -0.0002, 0.2344), (-1, 0, 0)), "gripper": ((0.3166, 0.0176, 0.2555), (0, -0.9988, -0.0487))}
+    expected = {"shoulder_pan": ((0.0388, 0, 0.0624), (0, 0, -1)),
+                "shoulder_lift": ((0.0692, -0.0183, 0.1166), (0, 1, 0)),
+                "elbow_flex": ((0.0972, -0.0183, 0.2292), (0, 1, 0)),
+                "wrist_flex": ((0.2321, -0.0183, 0.2344), (0, 1, 0)),
+                "wrist_roll": ((0.2932, -0.0002, 0.2344), (-1, 0, 0)),
+                "gripper": ((0.3166, 0.0176, 0.2555), (0, -0.9988, -0.0487))}
     for j, name in enumerate(names):
         np.testing.assert_allclose(d.xanchor[j], expected[name][0], atol=2e-4, err_msg=name)
         np.testing.assert_allclose(d.xaxis[j], expected[name][1], atol=2e-4, err_msg=name)
@@ -60,7 +63,8 @@ def test_scene_has_the_so101_chain_servos_and_objects():
     assert m.body_subtreemass[m.body("base").id] == pytest.approx(0.644, abs=1e-3)
     np.testing.assert_allclose(m.actuator_gainprm[:, 0], so101.SERVO_KP)
     np.testing.assert_allclose(m.actuator_biasprm[:, :3], np.tile([0, -so101.SERVO_KP, -so101.SERVO_KV], (6, 1)))
-    np.testing.assert_allclose(m.actuator_forcerange, np.tile([-2.94, 2.94], (6, 1)))
+    np.testing.assert_allclose(m.actuator_forcerange[:5], np.tile([-2.94, 2.94], (5, 1)))
+    np.testing.assert_allclose(m.actuator_forcerange[5], [-1.47, 1.47])  # LeRobot's 50% gripper torque limit
     assert m.opt.timestep == 0.005 and m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     assert m.opt.iterations >= 10 and m.opt.ls_iterations >= 20
     np.testing.assert_allclose(m.geom("cube").size, [0.0127] * 3)

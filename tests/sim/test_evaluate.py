@@ -71,8 +71,8 @@ class _KeyRecordingPolicy:
 
 @pytest.fixture(scope="module")
 def jaxact_policy():
-    policy = Policy(_jittery_chunk_fn, {"amplitude": jnp.float32(0.0)},
-                    PolicySpec(image_keys=(), state_dim=6, action_dim=6, chunk_size=_CHUNK), Execution(n_action_steps=4))
+    spec = PolicySpec(image_keys=(), state_dim=6, action_dim=6, chunk_size=_CHUNK)
+    policy = Policy(_jittery_chunk_fn, {"amplitude": jnp.float32(0.0)}, spec, Execution(n_action_steps=4))
     return _KeyRecordingPolicy(policy)
 
 
@@ -135,3 +135,34 @@ def test_bad_arguments_are_refused_before_any_rollout():
         evaluate(ScriptedExpert(control_hz=20.0), num_episodes=1, env_config=PHYSICS)
     with pytest.raises(ValueError, match="condition"):
         evaluate(ScriptedExpert(), condition="foggy", num_episodes=1)
+
+
+def _load_example():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "examples" / "evaluate.py"
+    spec = importlib.util.spec_from_file_location("example_evaluate", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_example_script_evaluates_the_expert_and_reads_camera_sizes_from_a_policy(tmp_path, capsys):
+    example = _load_example()
+    example.main(["--expert", "--episodes", "2", "--batch-size", "2", "--top-size", *map(str, RENDERED.top_size_hw),
+                  "--wrist-size", *map(str, RENDERED.wrist_size_hw), "--out-dir", str(tmp_path)])
+    summary = json.loads([line for line in capsys.readouterr().out.splitlines() if line.startswith("{")][-1])
+    assert summary["policy"] == "ScriptedExpert" and summary["full"]["successes"] == 2
+    assert (tmp_path / "in_distribution" / "summary.json").is_file()
+    assert len(list((tmp_path / "in_distribution").glob("*.mp4"))) == 2
+
+    class _Config:
+        image_keys = ("observation.images.wrist", "observation.images.top")
+        image_shapes = ((48, 64), (120, 160))
+
+    class _Policy:
+        model_config = _Config()
+
+    assert example.camera_sizes(_Policy()) == {"top": (120, 160), "wrist": (48, 64)}
+    with pytest.raises(SystemExit):
+        example.main(["--episodes", "1"])  # neither a policy folder nor --expert

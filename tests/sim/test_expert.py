@@ -44,9 +44,11 @@ def test_ik_reaches_top_down_grasps_aligned_with_a_cube_face():
     assert (approach[:, 2] < -np.cos(np.radians(1.0))).all()  # pointing down within 1 degree
     jaw = np.asarray(rot)[:, :, 0]
     # the jaw axis lies along one of the cube's face normals (yaw modulo 90 degrees), within 2 degrees
-    cos_to_face = np.maximum(np.abs((jaw * normal).sum(1)), np.abs(jaw[:, 0] * -normal[:, 1] + jaw[:, 1] * normal[:, 0]))
+    tangent = np.stack([-normal[:, 1], normal[:, 0], np.zeros(n)], 1)
+    cos_to_face = np.maximum(np.abs((jaw * normal).sum(1)), np.abs((jaw * tangent).sum(1)))
     assert (cos_to_face > np.cos(np.radians(2.0))).all()
-    assert ((np.asarray(q) >= so101.JOINT_LOWER_RAD[:5] - 1e-6) & (np.asarray(q) <= so101.JOINT_UPPER_RAD[:5] + 1e-6)).all()
+    q = np.asarray(q)
+    assert ((q >= so101.JOINT_LOWER_RAD[:5] - 1e-6) & (q <= so101.JOINT_UPPER_RAD[:5] + 1e-6)).all()
 
 
 def _fake_obs(seeds, cube_xy=(0.22, 0.09)):
