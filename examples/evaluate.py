@@ -61,12 +61,14 @@ def main(argv=None):
         from jaxact.models.pipeline import load_policy
         from jaxact.models.policy import Execution
 
-        execution = None
+        policy = load_policy(args.policy)
         if args.n_action_steps or args.temporal_ensemble_coeff is not None or args.ema_alpha is not None:
-            n_action_steps = 1 if args.temporal_ensemble_coeff is not None else args.n_action_steps
-            execution = Execution(n_action_steps=n_action_steps or 1,
-                                  temporal_ensemble_coeff=args.temporal_ensemble_coeff, ema_alpha=args.ema_alpha)
-        policy = load_policy(args.policy, execution)
+            saved = policy.execution  # override only what was asked for
+            ensemble = args.temporal_ensemble_coeff
+            policy = policy.with_execution(Execution(
+                n_action_steps=1 if ensemble is not None else (args.n_action_steps or saved.n_action_steps),
+                temporal_ensemble_coeff=ensemble,
+                ema_alpha=args.ema_alpha if args.ema_alpha is not None else saved.ema_alpha))
     sizes = camera_sizes(policy)
     env_config = EnvConfig(top_size_hw=tuple(args.top_size or sizes["top"]),
                            wrist_size_hw=tuple(args.wrist_size or sizes["wrist"]))
