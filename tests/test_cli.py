@@ -183,6 +183,17 @@ def test_train_subcommand_trains_bc_and_exports_a_loadable_policy(quickstart_run
         load_policy(tmp_path)
 
 
+def test_a_run_without_its_exported_policy_loads_from_the_best_checkpoint(quickstart_run, tmp_path):
+    _, out_dir, _ = quickstart_run
+    run_copy = tmp_path / "run"
+    shutil.copytree(out_dir / "train", run_copy, ignore=shutil.ignore_patterns("policy"))
+    obs = {OBS_STATE: np.full((1, 6), 5.0, np.float32),
+           CAMERA_TOP: np.full((1, *MICRO_SIZE, 3), 90, np.uint8), CAMERA_WRIST: np.zeros((1, *MICRO_SIZE, 3), np.uint8)}
+    restored, exported = load_policy(run_copy), load_policy(out_dir / "train" / "policy")
+    assert restored.model_config == exported.model_config and restored.execution == exported.execution
+    np.testing.assert_array_equal(restored.predict_chunk(obs), exported.predict_chunk(obs))
+
+
 def test_eval_subcommand_loads_the_saved_run_and_renders_at_its_training_size(quickstart_run, tmp_path, capsys,
                                                                               monkeypatch):
     import jaxact.sim

@@ -93,7 +93,7 @@ def model_config_for(ds, model_type: str, overrides: Mapping[str, Any] | None = 
     if model_type == "act":
         base["image_shapes"] = tuple(tuple(image_size) if image_size else _camera_shape(ds, key) for key in image_keys)
         base["pretrained_backbone_weights"] = None
-        chunk_size = int(overrides.get("chunk_size", 100))
+        chunk_size = int(overrides.get("chunk_size", cls.__dataclass_fields__["chunk_size"].default))
         if "n_action_steps" not in overrides and "temporal_ensemble_coeff" not in overrides:
             base["n_action_steps"] = chunk_size
     base.update(overrides)
@@ -253,12 +253,10 @@ def policy_from_checkpoint(run_dir: str | os.PathLike, step: int | None = None,
     train_config = dataclass_from_dict(TrainConfig, run_config.get("train_config") or {},
                                        source=f"{config_path} train_config")
     norm_stats = load_norm_stats(run_dir / "norm_stats.json")
-    init_size = config.image_shapes[0] if model_type == "act" and config.image_shapes else (64, 64)
-    if model_type == "bc":
-        init_size = config.image_size
-        config_for_init = dataclasses.replace(config, pretrained_backbone=None)  # shapes only: no file needed
-    else:
-        config_for_init = config
+    if model_type == "bc":  # parameter shapes only: the backbone file is not needed
+        config_for_init, init_size = dataclasses.replace(config, pretrained_backbone=None), config.image_size
+    else:  # ACT's parameter shapes do not depend on the image size
+        config_for_init, init_size = config, (config.image_shapes[0] if config.image_shapes else (64, 64))
     template_vars = jax.eval_shape(lambda: init_variables(model_type, config_for_init, 0, None, tuple(init_size)))
     template_vars = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), template_vars)
     optimizer = make_optimizer(train_config)
@@ -266,7 +264,10 @@ def policy_from_checkpoint(run_dir: str | os.PathLike, step: int | None = None,
     checkpointer = Checkpointer(run_dir / CHECKPOINT_DIR, keep=train_config.keep_checkpoints,
                                 keep_best=train_config.keep_best)
     try:
-        chosen = step if step is not None else (checkpointer.best_step() or checkpointer.latest_step())
+        chosen = step
+        if chosen is None:
+            best = checkpointer.best_step()
+            chosen = best if best is not None else checkpointer.latest_step()
         state, _, _ = checkpointer.restore(template, step=chosen)
     finally:
         checkpointer.close()
