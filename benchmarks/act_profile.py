@@ -20,7 +20,8 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   only (clip + AdamW update over the fp32 params).
 
 The batch lives on the device before timing (host-to-device copies are not in the timed steps).
-A wall-clock budget (``--budget-s``) stops starting parts that would not finish.
+A wall-clock budget (``--budget-s``) stops starting new parts; ``--child-timeout-s`` bounds each one (a full
+step compiles in ~60 s on an H100).
 """
 
 from __future__ import annotations
@@ -253,6 +254,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-trace", action="store_true")
     parser.add_argument("--baseline-root", default=str(REPO / ".baseline"))
     parser.add_argument("--budget-s", type=float, default=270.0, help="start no part after this many seconds")
+    parser.add_argument("--child-timeout-s", type=float, default=240.0, help="kill a part after this long")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     raw = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(raw)
@@ -280,9 +282,9 @@ def main(argv=None) -> int:
             continue
         try:
             child = subprocess.run([sys.executable, __file__, *passthrough, "--child", part], capture_output=True,
-                                   text=True, timeout=max(10.0, args.budget_s + 25.0 - elapsed))
+                                   text=True, timeout=args.child_timeout_s)
         except subprocess.TimeoutExpired:
-            print(json.dumps({"part": part, "error": "timed out (budget)"}), flush=True)
+            print(json.dumps({"part": part, "error": f"timed out after {args.child_timeout_s:.0f} s"}), flush=True)
             continue
         lines = [line for line in child.stdout.splitlines() if line.startswith("{")]
         if child.returncode or not lines:

@@ -345,11 +345,15 @@ class MultiheadAttention(nn.Module):
         k = proj("key")(key)
         v = proj("value")(value)
         q = q * jnp.asarray(1.0 / math.sqrt(head_dim), q.dtype)
+        out = None
         if (self.dropout == 0.0 or deterministic) and _use_cudnn_attention(q.dtype, head_dim):
             # No dropout on the probabilities: cuDNN's fused (flash) attention, softmax statistics in float32.
             mask = None if key_mask is None else key_mask[:, None, None, :]
-            out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
-        else:
+            try:
+                out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
+            except (NotImplementedError, RuntimeError, ValueError):  # this cuDNN / shape lacks it: XLA path below
+                out = None
+        if out is None:
             scores = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32)
             if key_mask is not None:
                 scores = jnp.where(key_mask[:, None, None, :], scores, -jnp.inf)
