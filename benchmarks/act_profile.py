@@ -16,6 +16,8 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   ``resnet.max_pool_3x3_s2``: what the custom max-pool backward buys.
 * ``no_attn_dropout``: ``new`` without dropout on the attention probabilities (so cuDNN flash attention runs in
   training too): what that would buy; it changes LeRobot's training recipe, so it is not the default.
+* ``s2d_conv1``: ``new`` with the 3-channel 7x7 stem conv run as a 4x4 conv over a space-to-depth input
+  (:func:`space_to_depth_conv1`, exact algebra): what that would buy.
 * ``parts``: backbone only (ResNet-18 forward + backward over the 2B camera images, bf16) and the optimizer
   only (clip + AdamW update over the fp32 params).
 
@@ -40,7 +42,35 @@ REPO = Path(__file__).resolve().parents[1]
 CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
-PARTS = ("new", "baseline", "jax_maxpool", "no_attn_dropout", "parts")
+PARTS = ("new", "baseline", "jax_maxpool", "no_attn_dropout", "s2d_conv1", "parts")
+
+
+def space_to_depth_conv1(resnet):
+    """A ``conv_frozen_bn`` that runs the 7x7 / stride-2 stem conv as a 4x4 / stride-1 conv over a 2x2
+    space-to-depth input (12 channels instead of 3; the kernel zero-padded to 8x8): the same products summed in
+    another order. Other convs are unchanged. Returns the function to install as ``resnet.conv_frozen_bn``."""
+    import jax
+    import jax.numpy as jnp
+
+    original = resnet.conv_frozen_bn
+
+    def conv(x, features, kernel, stride, padding, conv_name, bn_name, dtype=jnp.float32, param_dtype=jnp.float32):
+        if (kernel, stride) != (7, 2):
+            return original(x, features, kernel, stride, padding, conv_name, bn_name, dtype, param_dtype)
+        n, h, w, c = x.shape
+        weights = resnet._ConvKernel(features, kernel, param_dtype, name=conv_name)(c)
+        scale, shift = resnet.FrozenBatchNorm(dtype=dtype, name=bn_name).affine(features)
+        folded = jnp.pad(weights.astype(jnp.float32) * scale, ((0, 1), (0, 1), (0, 0), (0, 0)))  # (8, 8, c, o)
+        folded = folded.reshape(4, 2, 4, 2, c, features).transpose(0, 2, 1, 3, 4, 5).reshape(4, 4, 4 * c, features)
+        ho, wo = (h + 2 * padding - kernel) // 2 + 1, (w + 2 * padding - kernel) // 2 + 1
+        hp, wp = 2 * (ho + 3), 2 * (wo + 3)
+        xp = jnp.pad(x.astype(dtype), ((0, 0), (padding, hp - h - padding), (padding, wp - w - padding), (0, 0)))
+        xs = xp.reshape(n, hp // 2, 2, wp // 2, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hp // 2, wp // 2, 4 * c)
+        y = jax.lax.conv_general_dilated(xs, folded.astype(dtype), (1, 1), "VALID",
+                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return y + shift.astype(dtype)
+
+    return conv
 
 
 def _import_jaxact(root: Path):
@@ -155,6 +185,8 @@ def run_train_step(args, part: str) -> dict:
         import flax.linen as nn
 
         resnet.max_pool_3x3_s2 = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+    if part == "s2d_conv1":
+        resnet.conv_frozen_bn = space_to_depth_conv1(resnet)
     if part == "no_attn_dropout":
         class NoProbabilityDropout(act.MultiheadAttention):
             def __post_init__(self):
