@@ -24,10 +24,11 @@ run() {  # name, command...
   echo "   rc=$rc in $((SECONDS - t0)) s" | tee -a "$OUT/commands.log"; tail -3 "$OUT/$name.log"
 }
 for what in "$@"; do case $what in
-  train)  run train_step python3 benchmarks/train_step.py --lerobot ;;
-  render) run render python3 benchmarks/render.py --worlds 1 64 512 4096 --height 96 --width 128 ;;
-  sim)    run sim python3 benchmarks/sim.py ;;
-  loader) run loader python3 benchmarks/loader.py --gpu-host ;;
+  train)  run train_step timeout 330 python3 benchmarks/train_step.py --lerobot ;;
+  train-bf16) run train_step timeout 150 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16 ;;
+  render) run render timeout 120 python3 benchmarks/render.py --worlds 1 64 512 4096 --height 96 --width 128 ;;
+  sim)    run sim timeout 220 python3 benchmarks/sim.py --worlds 1 512 4096 --act-episodes 1000 --act-batch 500 ;;
+  loader) run loader timeout 170 python3 benchmarks/loader.py --gpu-host ;;
   tests)  run tests timeout 300 python3 -m pytest -q -x -p no:cacheprovider tests/models tests/sim/test_render.py ;;
 esac; done
 ls -la "$OUT"
