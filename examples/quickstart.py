@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import json
 import shutil
 import sys
@@ -74,13 +75,13 @@ class QuickstartConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
-        if self.val_episodes >= self.episodes:
-            raise ValueError(f"QuickstartConfig: val_episodes={self.val_episodes} leaves no training episodes of "
-                             f"episodes={self.episodes}")
         for name in ("episodes", "steps", "batch_size", "eval_episodes", "eval_batch_size", "collect_batch_size",
                      "chunk_size", "n_action_steps", "episode_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"QuickstartConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.val_episodes >= self.episodes:
+            raise ValueError(f"QuickstartConfig: val_episodes={self.val_episodes} leaves no training episodes of "
+                             f"episodes={self.episodes}")
 
     def act_overrides(self) -> dict[str, Any]:
         return dict(chunk_size=self.chunk_size, n_action_steps=self.n_action_steps, dim_model=self.dim_model,
@@ -209,9 +210,11 @@ def print_report(report: dict[str, Any]) -> None:
 def main(argv=None) -> int:
     defaults = QuickstartConfig()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("runs/quickstart"), help="output folder (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("runs/quickstart"),
+                        help="output folder (default: %(default)s)")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an earlier quickstart's output in --out (only a folder holding quickstart.json)")
+                        help="replace an earlier quickstart's output in --out (only a folder holding its "
+                             "quickstart.json or dataset/)")
     parser.add_argument("--episodes", type=int, default=defaults.episodes, help="demonstrations (default: %(default)s)")
     parser.add_argument("--steps", type=int, default=defaults.steps, help="ACT updates (default: %(default)s)")
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="default: %(default)s")
@@ -224,6 +227,16 @@ def main(argv=None) -> int:
     parser.add_argument("--quiet", action="store_true", help="only the final report")
     args = parser.parse_args(argv)
 
+    try:
+        config = dataclasses.replace(defaults, episodes=args.episodes, steps=args.steps, batch_size=args.batch_size,
+                                     lr=args.lr, eval_episodes=args.eval_episodes,
+                                     eval_batch_size=args.eval_batch_size, seed=args.seed)
+    except ValueError as err:
+        parser.error(str(err))
+    if importlib.util.find_spec("matplotlib") is None:
+        # jaxact.models.train.fit draws loss.png with matplotlib at the end of training: say so before the run.
+        sys.exit("quickstart: matplotlib is not installed; the training loop's loss plot needs it "
+                 "(pip install -e '.[plots]')")
     out_dir = args.out
     if out_dir.exists() and any(out_dir.iterdir()):
         if not args.overwrite:
@@ -233,9 +246,6 @@ def main(argv=None) -> int:
             sys.exit(f"quickstart: {out_dir} holds no earlier quickstart output ({REPORT_FILE} or dataset/); "
                      f"refusing to delete it")
         shutil.rmtree(out_dir)
-    config = dataclasses.replace(defaults, episodes=args.episodes, steps=args.steps, batch_size=args.batch_size,
-                                 lr=args.lr, eval_episodes=args.eval_episodes, eval_batch_size=args.eval_batch_size,
-                                 seed=args.seed)
     report = run_quickstart(config, out_dir, progress=not args.quiet)
     print_report(report)
     return 0

@@ -94,7 +94,7 @@ def test_quickstart_pipeline_writes_dataset_training_run_evaluations_and_video(q
     assert report["files"]["act_videos"][0] in printed
 
 
-def test_quickstart_refuses_a_non_empty_folder_it_did_not_write(tmp_path):
+def test_quickstart_refuses_a_non_empty_folder_it_did_not_write_and_bad_sizes(tmp_path, capsys):
     quickstart = _load_quickstart()
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(SystemExit, match="not empty"):
@@ -104,6 +104,9 @@ def test_quickstart_refuses_a_non_empty_folder_it_did_not_write(tmp_path):
     assert (tmp_path / "notes.txt").read_text() == "mine"
     with pytest.raises(ValueError, match="val_episodes"):
         quickstart.QuickstartConfig(episodes=2, val_episodes=2)
+    with pytest.raises(SystemExit):
+        quickstart.main(["--out", str(tmp_path / "new"), "--steps", "0"])
+    assert "steps must be >= 1, got 0" in capsys.readouterr().err and not (tmp_path / "new").exists()
 
 
 # ------------------------------------------------------------------------------------------------- the CLI
