@@ -186,7 +186,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                       verbose=not args.quiet)
     if args.table:
         print(result.table())
-    print(format_rate_table({Path(args.policy).name if args.policy != EXPERT else EXPERT: result}))
+    print(format_rate_table({args.policy: result}))
     for path in [*result.files.values(), *result.video_paths]:
         print(f"wrote {path}")
     return 0
