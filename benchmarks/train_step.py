@@ -4,6 +4,8 @@
     python benchmarks/train_step.py --lerobot        # + LeRobot 0.6 ACTPolicy (torch, fp32; TF32 on and off)
     python benchmarks/train_step.py --lerobot --lerobot-python /venvs/lerobot/bin/python   # torch elsewhere
     python benchmarks/train_step.py --tiny           # CPU smoke check (tiny model, 48x64 images, few steps)
+    python benchmarks/train_step.py --devices 1 2 4 8 --dtypes bfloat16   # data-parallel scaling on one host
+    XLA_FLAGS=--xla_force_host_platform_device_count=4 python benchmarks/train_step.py --tiny --devices 1 2 4
 
 Prints one JSON line. For each jaxact dtype: train steps/s (after warm-up, ``block_until_ready`` on the final
 state), peak device memory (``device.memory_stats()``), model FLOPs per step from the compiled step's
@@ -14,6 +16,11 @@ fp32, which XLA and LeRobot's default TF32 use on Ampere/Hopper), and ``predict_
 ``--devices`` GPUs (data parallel; global batch = batch x devices). LeRobot's step is ``lerobot-train``'s
 update: forward (with its ``.item()`` loss reads), backward, ``clip_grad_norm_(10)``, AdamW step, zero_grad,
 on normalised inputs of the same shapes, with TF32 on (lerobot-train's default) and off.
+
+Scaling (``--devices 1 2 4 ...``, each count capped at the local device count): the same per-device batch at
+every count (weak scaling), so the ideal is constant steps/s. Per count and dtype: steps/s, global samples/s,
+samples/s per device, and efficiency = samples/s at N / (N x samples/s at the smallest count) (= steps/s at N /
+steps/s at 1 when the smallest count is 1).
 
 One invocation runs everything on the same GPU, one after the other, each part in a fresh child process (so
 each peak-memory counter starts at zero and torch's and jax's CUDA libraries never share a process); the
@@ -85,7 +92,7 @@ def peak_memory_bytes(device) -> int | None:
     return int(stats.get("peak_bytes_in_use", stats.get("bytes_in_use", 0))) or None
 
 
-def bench_jaxact(args, config, dtype: str, norm_stats: dict) -> dict:
+def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -> dict:
     import jax
 
     from jaxact.models import act
@@ -94,19 +101,17 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict) -> dict:
     from jaxact.models.train import (DATA_AXIS, TrainConfig, act_loss_fn, create_train_state, make_optimizer,
                                      make_train_step)
 
-    devices = jax.local_devices()[: args.devices]
-    if len(devices) < args.devices:
-        raise SystemExit(f"--devices {args.devices}: only {len(jax.local_devices())} local device(s)")
+    devices = jax.local_devices()[:num_devices]
     mesh = Mesh(np.asarray(devices), (DATA_AXIS,))
     cfg = dataclasses.replace(config, compute_dtype=dtype)
     params, constants = act.init_act(jax.random.key(0), cfg)
     variables = {"params": params, "constants": constants}
-    train_config = TrainConfig.act_study(compute_dtype=dtype, batch_size=args.batch * args.devices)
+    train_config = TrainConfig.act_study(compute_dtype=dtype, batch_size=args.batch * num_devices)
     optimizer = make_optimizer(train_config)
     step = make_train_step(act_loss_fn(cfg, norm_stats), optimizer, mesh=mesh, compute_dtype=dtype)
     state = step.place_state(create_train_state(variables, optimizer, seed=0))
     rng = np.random.default_rng(0)
-    batch = step.place_batch(make_batch(rng, cfg, args.batch * args.devices, args.image_size))
+    batch = step.place_batch(make_batch(rng, cfg, args.batch * num_devices, args.image_size))
 
     compile_start = time.perf_counter()
     compiled = step.jitted.lower(state, batch).compile()
@@ -136,7 +141,8 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict) -> dict:
         key = "mfu" if len(devices) == 1 else "mfu_per_device_assuming_per_device_cost_analysis"
         result[key] = flops * steps_per_s / peak
         result["mfu_peak_flops_per_device"] = peak
-    if not args.no_predict:
+    result["num_devices"] = num_devices
+    if not args.no_predict and num_devices == min(args.devices):
         result.update(bench_predict(args, cfg, params, constants, norm_stats))
     return result
 
@@ -247,7 +253,8 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=50, help="timed steps")
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--dtypes", nargs="+", default=("float32", "bfloat16"), choices=("float32", "bfloat16"))
-    parser.add_argument("--devices", type=int, default=1, help="data-parallel devices (global batch = batch x N)")
+    parser.add_argument("--devices", type=int, nargs="+", default=(1,),
+                        help="data-parallel device counts, each timed in its own process (global batch = batch x N)")
     parser.add_argument("--predict-calls", type=int, default=100)
     parser.add_argument("--no-predict", action="store_true")
     parser.add_argument("--lerobot", action="store_true", help="also time LeRobot's ACTPolicy (torch) here")
@@ -257,6 +264,7 @@ def main(argv=None) -> int:
     parser.add_argument("--in-process", action="store_true",
                         help="run the jaxact dtypes in this process (their peak memory then accumulates)")
     parser.add_argument("--child-dtype", help=argparse.SUPPRESS)  # one jaxact dtype in a fresh process
+    parser.add_argument("--child-devices", type=int, help=argparse.SUPPRESS)  # ... on this many devices
     raw_argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(raw_argv)
     args.image_size = tuple(args.image_size)
@@ -264,28 +272,47 @@ def main(argv=None) -> int:
         if args.image_size == (480, 640):
             args.image_size = (48, 64)
         args.batch, args.steps, args.warmup, args.predict_calls = 2, 2, 1, 3
+    if any(n < 1 for n in args.devices):
+        parser.error(f"--devices: counts must be >= 1, got {args.devices}")
+    args.devices = sorted(set(args.devices))
     if args.lerobot_only:  # a child (or a torch-only environment): no jax import
         print(json.dumps({"tf32_on": bench_lerobot(args, tf32=True), "tf32_off": bench_lerobot(args, tf32=False)}))
         return 0
     if args.child_dtype:
-        print(json.dumps(bench_jaxact_child(args, args.child_dtype)))
+        print(json.dumps(bench_jaxact_child(args, args.child_dtype, args.child_devices or args.devices[0])))
         return 0
     passthrough = [a for a in raw_argv if a not in ("--lerobot", "--in-process")]
-    if args.in_process:
-        results = {dtype: bench_jaxact_child(args, dtype) for dtype in args.dtypes}
-    else:
-        results = {dtype: run_child(sys.executable, passthrough + ["--child-dtype", dtype], f"jaxact {dtype}")
-                   for dtype in args.dtypes}
-    shared = ("device", "platform", "jax", "config")
-    first = next(iter(results.values()))
+    by_devices: dict[int, dict[str, dict]] = {}
+    for count in args.devices:
+        if args.in_process:
+            by_devices[count] = {dtype: bench_jaxact_child(args, dtype, count) for dtype in args.dtypes}
+        else:
+            by_devices[count] = {
+                dtype: run_child(sys.executable, passthrough + ["--child-dtype", dtype, "--child-devices", str(count)],
+                                 f"jaxact {dtype} on {count} device(s)")
+                for dtype in args.dtypes}
+    skipped = {n: r[args.dtypes[0]]["skipped"] for n, r in by_devices.items() if "skipped" in r[args.dtypes[0]]}
+    measured = {n: r for n, r in by_devices.items() if n not in skipped}
+    if not measured:
+        raise SystemExit(f"--devices {args.devices}: {next(iter(skipped.values()))}")
+    shared = ("device", "platform", "jax", "config", "local_devices")
+    base_count = min(measured)
+    first = measured[base_count][args.dtypes[0]]
     out = {
         "benchmark": "act_train_step",
         "tiny_smoke_check": bool(args.tiny),
         **{key: first[key] for key in shared},
-        "devices": args.devices,
+        "devices": base_count if len(measured) == 1 else sorted(measured),
         "timed_steps": args.steps,
-        "jaxact": {dtype: {k: v for k, v in r.items() if k not in shared} for dtype, r in results.items()},
+        "jaxact": {dtype: {k: v for k, v in r.items() if k not in shared}
+                   for dtype, r in measured[base_count].items()},
     }
+    if len(args.devices) > 1:
+        out["jaxact_by_devices"] = {str(n): {d: {k: v for k, v in r.items() if k not in shared}
+                                             for d, r in results.items()} for n, results in measured.items()}
+        out["scaling"] = scaling_table(measured, args.batch, base_count)
+    if skipped:
+        out["skipped_device_counts"] = {str(n): why for n, why in skipped.items()}
     if args.lerobot:
         out["lerobot"] = run_child(args.lerobot_python or sys.executable, passthrough + ["--lerobot-only"], "LeRobot")
         if out["lerobot"]["tf32_on"]["params"] != out["config"]["params"]:
@@ -298,6 +325,22 @@ def main(argv=None) -> int:
     return 0
 
 
+def scaling_table(measured: dict[int, dict[str, dict]], batch_per_device: int, base_count: int) -> dict:
+    """Per dtype, one row per device count: steps/s, global and per-device samples/s, weak-scaling efficiency."""
+    table = {}
+    for dtype in next(iter(measured.values())):
+        base = measured[base_count][dtype]["train_steps_per_s"] * batch_per_device  # samples/s per device there
+        rows = []
+        for count in sorted(measured):
+            steps_per_s = measured[count][dtype]["train_steps_per_s"]
+            samples_per_s = steps_per_s * batch_per_device * count
+            rows.append({"devices": count, "global_batch": batch_per_device * count, "train_steps_per_s": steps_per_s,
+                         "samples_per_s": samples_per_s, "samples_per_s_per_device": samples_per_s / count,
+                         "efficiency": samples_per_s / (count * base)})
+        table[dtype] = rows
+    return table
+
+
 def run_child(python: str, argv: list[str], what: str) -> dict:
     """Run this script in a fresh process; its last stdout line is its JSON result."""
     child = subprocess.run([python, str(Path(__file__).resolve()), *argv], capture_output=True, text=True)
@@ -307,8 +350,12 @@ def run_child(python: str, argv: list[str], what: str) -> dict:
     return json.loads(lines[-1])
 
 
-def bench_jaxact_child(args, dtype: str) -> dict:
+def bench_jaxact_child(args, dtype: str, num_devices: int) -> dict:
     import jax
+
+    if num_devices > jax.local_device_count():
+        return {"skipped": f"{num_devices} devices asked, {jax.local_device_count()} local "
+                           f"{jax.local_devices()[0].device_kind} device(s)"}
 
     from jaxact.models import act
 
@@ -317,8 +364,8 @@ def bench_jaxact_child(args, dtype: str) -> dict:
     norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
                                      "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
     device = jax.local_devices()[0]
-    result = bench_jaxact(args, config, dtype, norm_stats)
-    result.update(device=device.device_kind, platform=device.platform, jax=jax.__version__, config={
+    result = bench_jaxact(args, config, dtype, norm_stats, num_devices)
+    result.update(local_devices=jax.local_device_count(), device=device.device_kind, platform=device.platform, jax=jax.__version__, config={
         "dim_model": config.dim_model, "chunk_size": config.chunk_size, "cameras": len(config.image_keys),
         "image_size": list(args.image_size), "batch_per_device": args.batch, "params": act.count_params(config)})
     return result
