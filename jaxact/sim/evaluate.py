@@ -1,4 +1,5 @@
-"""Batched evaluation of any jaxact policy in the SO-101 sim: one jitted ``lax.scan`` over time, ``vmap`` over worlds.
+"""Batched evaluation of any jaxact policy in the SO-101 sim: one jitted ``lax.scan`` over time, ``vmap`` over worlds,
+the worlds of each batch sharded over all local devices.
 
     result = evaluate(policy, condition="in_distribution", num_episodes=100, seed=0, batch_size=50)
     result["full"]["rate"], result["full"]["ci95"]          # success rate and Wilson 95% interval
@@ -15,6 +16,11 @@ Episode ``i`` of a seed always starts from ``fold_in(PRNGKey(seed), i)``, whatev
 are reproducible and batches can be resized. Subtasks: ``pick`` (the cube was lifted), ``place`` (it was in the
 bowl after a pick), ``full`` (placed and the arm returned home with the cube still in the bowl) — the latched
 flags of ``jaxact.sim.env``.
+
+Devices: each batch's worlds are split over a 1-D ``("worlds",)`` mesh of the local devices (``devices=``; default
+all), the policy's params replicated. A batch whose size is not a multiple of the device count is padded with
+dummy worlds (copies of its first episode's reset key) that are simulated and dropped from every result, so the
+episodes, their batches and their results are the same on 1 or N devices.
 """
 
 from __future__ import annotations
@@ -32,12 +38,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxact.features import CAMERA_TOP, CAMERA_WRIST, OBS_STATE
 from jaxact.sim import so101
 from jaxact.sim.env import BOWL_POS, CUBE_POS, EnvConfig, PickPlaceEnv, policy_observation
 
 SUBTASKS = ("pick", "place", "full")
+WORLD_AXIS = "worlds"
 WILSON_Z95 = 1.959963984540054
 
 
@@ -123,18 +131,57 @@ def _fmt(value) -> str:
 
 
 # --------------------------------------------------------------------------------------------- evaluation
+def world_mesh(devices=None) -> Mesh:
+    """A 1-D ``("worlds",)`` mesh: ``devices`` None = all local devices, an int n = the first n, or a sequence."""
+    local = jax.local_devices()
+    if devices is None:
+        chosen = local
+    elif isinstance(devices, (int, np.integer)) and not isinstance(devices, bool):
+        if not 1 <= int(devices) <= len(local):
+            raise ValueError(f"evaluate: devices={devices} but {len(local)} local device(s) exist; expected 1.."
+                             f"{len(local)}")
+        chosen = local[:int(devices)]
+    else:
+        chosen = list(devices)
+        if not chosen or any(not isinstance(d, jax.Device) for d in chosen):
+            raise ValueError(f"evaluate: devices must be None, an int or a non-empty sequence of jax devices, "
+                             f"got {devices!r}")
+    return Mesh(np.asarray(chosen), (WORLD_AXIS,))
+
+
+def padded_batch_size(batch_size: int, num_devices: int) -> int:
+    """``batch_size`` rounded up to a multiple of ``num_devices`` (the extra worlds are dummies, dropped)."""
+    return -(-batch_size // num_devices) * num_devices
+
+
 @functools.lru_cache(maxsize=8)
-def compiled_rollout(config: EnvConfig, policy, batch_size: int, num_steps: int, num_video_worlds: int = 0):
-    """The jitted rollout of one batch, cached per (config, policy, sizes) so repeated calls compile once.
+def compiled_rollout(config: EnvConfig, policy, batch_size: int, num_steps: int, num_video_worlds: int = 0,
+                     mesh: Mesh | None = None):
+    """The jitted rollout of one batch, cached per (config, policy, sizes, mesh) so repeated calls compile once.
 
     ``(params, episode_keys (B, 2)) -> trace`` with (numpy after ``device_get``): ``picked``/``placed``/
     ``returned_home`` (T, B) bool per step (latched); ``cube_start``/``bowl_pos`` (B, 3); ``state`` (T+1, B, 6)
     and ``action`` (T, B, 6) in LeRobot units (state[t] is the observation action[t] answered); and, for the
-    first ``num_video_worlds`` worlds, ``frames`` {camera key: (T+1, V, H, W, 3) uint8}.
+    first ``num_video_worlds`` worlds, ``frames`` {camera key: (T+1, V, H, W, 3) uint8}. With ``mesh``
+    (``world_mesh(devices)``; default: the first local device only) the B worlds are split on its ``"worlds"``
+    axis (B must be a multiple of its size) and ``params`` are replicated. Pass keys placed with
+    ``NamedSharding(mesh, PartitionSpec("worlds"))`` (as ``evaluate`` does): jit compiles once per input placement.
     """
+    mesh = world_mesh(1) if mesh is None else mesh
+    if batch_size % mesh.devices.size:
+        raise ValueError(f"compiled_rollout: batch_size={batch_size} is not a multiple of the mesh's "
+                         f"{mesh.devices.size} devices (evaluate pads batches with padded_batch_size)")
+    per_world = NamedSharding(mesh, PartitionSpec(WORLD_AXIS))
+    replicated = NamedSharding(mesh, PartitionSpec())
     env = PickPlaceEnv(config)
     privileged = bool(getattr(policy, "uses_privileged_obs", False))
     camera_keys = [k for k in (CAMERA_TOP, CAMERA_WRIST) if config.render] if num_video_worlds else []
+
+    def on_worlds(tree):
+        # Leaves indexed by world (leading axis B) stay split over the devices; scalars etc. are left alone.
+        return jax.tree_util.tree_map(
+            lambda x: jax.lax.with_sharding_constraint(x, per_world)
+            if getattr(x, "ndim", 0) >= 1 and x.shape[0] == batch_size else x, tree)
 
     def visible(obs):
         return obs if privileged else policy_observation(obs)
@@ -143,18 +190,18 @@ def compiled_rollout(config: EnvConfig, policy, batch_size: int, num_steps: int,
         return {"state": state.obs[OBS_STATE], **{k: state.obs[k][:num_video_worlds] for k in camera_keys}}
 
     def rollout(params, keys):
-        state = jax.vmap(env.reset)(keys)
-        policy_state = policy.initial_state(batch_size)
+        state = on_worlds(jax.vmap(env.reset)(keys))
+        policy_state = on_worlds(policy.initial_state(batch_size))
         cube_start, bowl = state.obs[CUBE_POS], state.obs[BOWL_POS]
 
         def body(carry, _):
             state, policy_state = carry
             action, policy_state = policy.step(params, policy_state, visible(state.obs))
             seen = record(state)
-            state = jax.vmap(env.step)(state, action)
+            state = on_worlds(jax.vmap(env.step)(state, on_worlds(action)))
             out = {"picked": state.picked, "placed": state.placed, "returned_home": state.returned_home,
                    "action": action, "seen": seen}
-            return (state, policy_state), out
+            return (state, on_worlds(policy_state)), out
 
         (state, _), trace = jax.lax.scan(body, (state, policy_state), None, length=num_steps)
         last = record(state)
@@ -163,7 +210,7 @@ def compiled_rollout(config: EnvConfig, policy, batch_size: int, num_steps: int,
                 "action": trace["action"], "state": seen.pop("state"), "frames": seen,
                 "cube_start": cube_start, "bowl_pos": bowl}
 
-    return jax.jit(rollout)
+    return jax.jit(rollout, in_shardings=(replicated, per_world))
 
 
 def episode_keys(seed: int, episode_indices: np.ndarray) -> jax.Array:
@@ -180,7 +227,7 @@ def _first_step(flags: np.ndarray) -> int | None:
 def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50, seed: int = 0,
              batch_size: int | None = None, *, params: Any = None, env_config: EnvConfig | None = None,
              num_steps: int | None = None, out_dir: str | os.PathLike | None = None, num_videos: int = 2,
-             verbose: bool = False) -> EvalResult:
+             devices=None, verbose: bool = False) -> EvalResult:
     """Roll ``policy`` out for ``num_episodes`` episodes of ``condition``; return rates, CIs and the table.
 
     params: the policy's variables (default ``policy.params``). env_config: camera sizes, rendering, control
@@ -188,7 +235,9 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
     they were trained on. num_steps: control steps per episode (default ``env_config.episode_steps``).
     num_videos: episodes (the first ones) whose camera frames are kept in ``result.frames`` and, with
     ``out_dir``, written as mp4s (top and wrist side by side, PyAV/libx264). out_dir: if given, also writes
-    ``summary.json`` and ``episodes.csv``.
+    ``summary.json`` and ``episodes.csv``. devices: where each batch's worlds run, split evenly (None: all
+    local devices; an int n: the first n; or a sequence of devices); a batch is padded with dropped dummy worlds
+    to a multiple of the device count.
     """
     if not isinstance(num_episodes, int) or num_episodes < 1:
         raise ValueError(f"evaluate: num_episodes must be an int >= 1, got {num_episodes!r}")
@@ -210,17 +259,24 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
                          f"{config.control_hz}")
     num_videos = max(0, min(int(num_videos), num_episodes, batch_size)) if config.render else 0
 
-    rollout = compiled_rollout(config, policy, batch_size, num_steps, num_videos)
+    mesh = world_mesh(devices)
+    num_devices = int(mesh.devices.size)
+    worlds = padded_batch_size(batch_size, num_devices)  # batch_size episodes + dummy worlds, dropped
+    rollout = compiled_rollout(config, policy, worlds, num_steps, num_videos, mesh)
     num_batches = -(-num_episodes // batch_size)
     indices = np.arange(num_batches * batch_size)  # the last batch is padded with extra episodes, discarded
     keys = episode_keys(seed, indices)
+    per_world = NamedSharding(mesh, PartitionSpec(WORLD_AXIS))
 
     rows: list[dict[str, Any]] = []
     frames = None
     batch_times_s = []
     for b in range(num_batches):
         start = time.perf_counter()
-        trace = jax.device_get(rollout(params, keys[b * batch_size:(b + 1) * batch_size]))
+        batch_keys = keys[b * batch_size:(b + 1) * batch_size]
+        if worlds > batch_size:
+            batch_keys = jnp.concatenate([batch_keys, jnp.repeat(batch_keys[:1], worlds - batch_size, axis=0)])
+        trace = jax.device_get(rollout(params, jax.device_put(batch_keys, per_world)))
         batch_times_s.append(time.perf_counter() - start)
         if b == 0 and num_videos:
             frames = trace["frames"]
@@ -248,15 +304,15 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
         rates[subtask] = {"rate": successes / len(rows), "ci95": (lo, hi), "successes": successes,
                           "episodes": len(rows)}
     steady = batch_times_s[1:] or batch_times_s
-    env_steps_per_s = batch_size * num_steps / (sum(steady) / len(steady))
+    env_steps_per_s = batch_size * num_steps / (sum(steady) / len(steady))  # real episodes only
     summary = {
         "policy": type(policy).__name__, "condition": condition, "seed": seed, "num_episodes": num_episodes,
-        "batch_size": batch_size, "num_steps": num_steps, "control_hz": config.control_hz,
+        "batch_size": batch_size, "num_devices": num_devices, "worlds_per_batch": worlds, "num_steps": num_steps, "control_hz": config.control_hz,
         "substeps": config.substeps, "render": config.render, "image_sizes": config.image_sizes,
         **{s: {"rate": rates[s]["rate"], "ci95": list(rates[s]["ci95"]), "successes": rates[s]["successes"]}
            for s in SUBTASKS},
         "wall_s": sum(batch_times_s), "first_batch_s": batch_times_s[0],
-        "env_steps_per_s": env_steps_per_s, "device": str(jax.devices()[0]),
+        "env_steps_per_s": env_steps_per_s, "device": str(mesh.devices.flat[0]),
     }
     result = EvalResult(pick=rates["pick"], place=rates["place"], full=rates["full"], episodes=rows,
                         summary=summary,
