@@ -29,6 +29,8 @@ for what in "$@"; do case $what in
   render) run render timeout 120 python3 benchmarks/render.py --worlds 1 64 512 4096 --height 96 --width 128 ;;
   sim)    run sim timeout 220 python3 benchmarks/sim.py --worlds 1 512 4096 --act-episodes 1000 --act-batch 500 ;;
   loader) run loader timeout 170 python3 benchmarks/loader.py --gpu-host ;;
+  loader-native) run loader timeout 105 python3 benchmarks/loader.py --episodes 12 --frames-per-episode 337 --repeats 1 --batches 500 --skip-resized --no-stats ;;
+  sim-short) run sim timeout 140 python3 benchmarks/sim.py --worlds 4096 --act-episodes 1000 --act-batch 500 ;;
   tests)  run tests timeout 300 python3 -m pytest -q -x -p no:cacheprovider tests/models tests/sim/test_render.py ;;
 esac; done
 ls -la "$OUT"
