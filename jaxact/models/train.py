@@ -15,7 +15,7 @@ result.best_variables()                               # restored from the best c
   rate for parameters under a module whose name starts with ``backbone``; ``optimizer="adam"`` gives
   torch's Adam (L2 weight decay added to the gradient) for the study's BC.
 - ``make_train_step``: ``jax.jit`` once with ``donate_argnums=0``, the state replicated and the batch split on the
-  ``"data"`` axis of a ``Mesh`` over all local devices (``NamedSharding``). ``compute_dtype="bfloat16"`` casts
+  ``"data"`` axis of a ``Mesh`` over all devices (``NamedSharding``; docs/multi_gpu.md for several hosts). ``compute_dtype="bfloat16"`` casts
   params and constants to bfloat16 for the forward/backward pass (models compute in their params' dtype);
   gradients and the optimizer update stay float32.
 - ``fit``: early stopping on ``val_mae`` with patience, orbax checkpoints (``jaxact.models.checkpoint``) with
@@ -96,7 +96,7 @@ class TrainConfig:
     lr / backbone_lr: learning rates (backbone: parameters under modules named ``backbone*``); constant schedule.
     weight_decay, betas, adam_eps: optimizer constants. grad_clip_norm: global-norm clip (None: off).
     compute_dtype: "float32" or "bfloat16" (fp32 master params either way).
-    data_parallel: shard batches over all local devices (else the first device only).
+    data_parallel: shard batches over all devices (one host: all local ones; else the first device only).
     log_every: train metrics to JSONL every N steps. eval_every / save_every: validation / checkpoint period.
     keep_checkpoints: the latest K checkpoints kept (plus the best by ``val_mae`` when ``keep_best``).
     early_stopping_patience: evaluations without a ``val_mae`` improvement > ``early_stopping_min_delta``
@@ -260,9 +260,14 @@ def create_train_state(variables: Mapping[str, Any], optimizer: optax.GradientTr
 
 # ---------------------------------------------------------------------------------------------------- steps
 def make_mesh(data_parallel: bool = True) -> Mesh:
-    """A 1-D ``("data",)`` mesh over all local devices (or just the first)."""
-    devices = jax.local_devices() if data_parallel else jax.local_devices()[:1]
-    return Mesh(np.asarray(devices), (DATA_AXIS,))
+    """A 1-D ``("data",)`` mesh over every device of every process (one host: all local devices), or just the
+    first local device (``data_parallel=False``, single-process only). docs/multi_gpu.md: multi-host start."""
+    if data_parallel:
+        return Mesh(np.asarray(jax.devices()), (DATA_AXIS,))
+    if jax.process_count() > 1:
+        raise TrainConfigError(f"data_parallel=False runs on one device, but this job has {jax.process_count()} "
+                               "processes (jax.distributed.initialize): keep data_parallel=True")
+    return Mesh(np.asarray(jax.local_devices()[:1]), (DATA_AXIS,))
 
 
 def _cast_floating(tree, dtype):
@@ -288,17 +293,42 @@ class _Sharded:
         self.data = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
         self.num_devices = mesh.devices.size
 
-    def put_batch(self, batch: Mapping[str, Any]):
+    def put_batch(self, batch: Mapping[str, Any], *, allow_ragged: bool = False):
+        """``(global arrays split on the data axis, batch size)`` from the global host batch.
+
+        Every process passes the same global batch (same loader, same seed); each copies only the rows of its
+        own devices (``jax.make_array_from_callback``), so one process or many run the same code. A batch size
+        not divisible by the device count is an error, except with ``allow_ragged`` (a last, smaller validation
+        batch) in a single process, where the batch is replicated instead.
+        """
         arrays = _array_batch(batch)
         sizes = {np.shape(v)[0] for v in arrays.values()}
         if len(sizes) != 1:
             raise TrainConfigError(f"batch entries disagree on the batch size: { {k: np.shape(v) for k, v in arrays.items()} }")
         size = sizes.pop()
-        sharding = self.data if size % self.num_devices == 0 else self.replicated
-        return jax.device_put(arrays, sharding), size
+        if size % self.num_devices:
+            if not (allow_ragged and jax.process_count() == 1):
+                raise TrainConfigError(
+                    f"a batch of {size} samples cannot be split evenly over the {self.num_devices} devices of the "
+                    f"'{DATA_AXIS}' mesh; use a batch size that is a multiple of {self.num_devices} "
+                    "(or TrainConfig.data_parallel=False for one device)")
+            return jax.device_put(arrays, self.replicated), size
+        return {key: self._global_array(value) for key, value in arrays.items()}, size
+
+    def _global_array(self, value):
+        if isinstance(value, jax.Array) and value.sharding == self.data:
+            return value
+        host = np.asarray(value)
+        return jax.make_array_from_callback(host.shape, self.data, lambda index: host[index])
 
     def put_state(self, state):
-        return jax.device_put(state, self.replicated)
+        """The state replicated on every device of the mesh, built from this process's host copy (every process
+        holds the same initial or restored state), so one process and many run the same code."""
+        def replicate(leaf):
+            host = np.asarray(jax.device_get(leaf))
+            return jax.make_array_from_callback(host.shape, self.replicated, lambda index: host[index])
+
+        return jax.tree_util.tree_map(replicate, state)
 
 
 def make_train_step(
@@ -390,7 +420,7 @@ def evaluate(eval_step, state: TrainState, batches: Iterable[Mapping[str, Any]],
         for index, batch in enumerate(iterator):
             if max_batches is not None and index >= max_batches:
                 break
-            device_batch, size = sharded.put_batch(batch)
+            device_batch, size = sharded.put_batch(batch, allow_ragged=True)
             metrics = eval_step(state, device_batch)
             for key, value in metrics.items():
                 totals[key] = totals.get(key, 0.0) + value * size
@@ -522,6 +552,16 @@ class _MetricsSink:
             self.tensorboard.close()
 
 
+class _NullSink:
+    """The metrics sink of processes other than 0 (only process 0 writes run files)."""
+
+    def write(self, record: dict) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def read_metrics(path: str | os.PathLike) -> list[dict]:
     """The records of a ``metrics.jsonl`` file."""
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
@@ -619,7 +659,7 @@ def fit(
     mesh = make_mesh(config.data_parallel)
     if config.batch_size % mesh.devices.size:
         raise TrainConfigError(
-            f"TrainConfig.batch_size={config.batch_size} is not divisible by the {mesh.devices.size} local devices; "
+            f"TrainConfig.batch_size={config.batch_size} is not divisible by the {mesh.devices.size} devices; "
             "choose a multiple or set data_parallel=False"
         )
     sharded = _Sharded(mesh)
@@ -641,23 +681,25 @@ def fit(
             if not hasattr(train_data, "load_state_dict"):
                 raise TrainConfigError("the checkpoint holds a loader position but train_data has no load_state_dict")
             train_data.load_state_dict(loader_state)
-    if norm_stats is not None:
+    primary = jax.process_index() == 0  # multi-process: run files are written once (orbax coordinates its own)
+    if norm_stats is not None and primary:
         from jaxact.data.stats import save_norm_stats
 
         save_norm_stats(run_dir / "norm_stats.json", norm_stats)
-    (run_dir / "config.json").write_text(json.dumps(run_config, indent=2, default=str) + "\n")
+    if primary:
+        (run_dir / "config.json").write_text(json.dumps(run_config, indent=2, default=str) + "\n")
 
     if val_data is None and config.early_stopping_patience is not None:
         warnings.warn("TrainConfig.early_stopping_patience is set but there is no val_data: training runs all "
                       f"{config.steps} steps (give a validation split to stop early)", stacklevel=2)
     train_step = make_train_step(loss_fn, optimizer, mesh=mesh, compute_dtype=config.compute_dtype)
     eval_step = make_eval_step(loss_fn) if val_data is not None else None
-    sink = _MetricsSink(run_dir, config, resume_step, run_config)
+    sink = _MetricsSink(run_dir, config, resume_step, run_config) if primary else _NullSink()
     state = sharded.put_state(state)
     step = int(state.step)
     stopped_early = False
     bar = None
-    if progress:
+    if progress and primary:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
@@ -724,7 +766,7 @@ def fit(
             bar.close()
         checkpointer.wait()
         sink.close()
-    if any(True for _ in read_metrics(sink.path)):
+    if primary and any(True for _ in read_metrics(sink.path)):
         plot_metrics(sink.path, run_dir / PLOT_FILE)
     return FitResult(state=state, step=step, stopped_early=stopped_early, best_step=early["best_step"],
                      best_val_mae=early["best_val_mae"], run_dir=run_dir, checkpointer=checkpointer)
