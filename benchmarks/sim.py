@@ -10,9 +10,12 @@ An env step is one 10 Hz control step (20 physics steps of 5 ms) of the scripted
 they do in evaluation. The CPU baseline replays the same expert actions in C MuJoCo (``mj_step``, one thread)
 and renders both cameras with ``mujoco.Renderer`` (set ``MUJOCO_GL=egl`` or ``osmesa``) in the same run.
 ``--act-episodes N`` also times ``jaxact.sim.evaluate`` of an ACT policy (LeRobot's default config, random
-weights: speed only) over N rendered episodes.
+weights: speed only) over N rendered episodes. ``--devices N`` splits the worlds of every MJX run (and the ACT
+evaluation, through ``evaluate(devices=N)``) over the first N local devices (``jaxact.sim.evaluate.world_mesh``);
+a world count that is not a multiple of N is reported as an error line.
 
     python benchmarks/sim.py                                   # the default sweep
+    python benchmarks/sim.py --devices 8 --worlds 1024 4096    # worlds split over 8 GPUs of one host
     python benchmarks/sim.py --worlds 2 --steps 4 --cpu-steps 20 --height 32 --width 32 --act-episodes 2 \
         --act-batch 2 --act-tiny                                # a CPU smoke run
 """
@@ -27,30 +30,42 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from jaxact.sim import EnvConfig, PickPlaceEnv, ScriptedExpert, so101
+from jaxact.sim.evaluate import WORLD_AXIS, world_mesh
 
 
 def _line(record: dict) -> None:
     print(json.dumps(record), flush=True)
 
 
-def mjx_throughput(worlds: int, render: bool, steps: int, height: int, width: int, shadows: bool):
-    """env-steps/s of ``worlds`` vmapped worlds driven by the expert for ``steps`` control steps."""
+def mjx_throughput(worlds: int, render: bool, steps: int, height: int, width: int, shadows: bool,
+                   devices: int = 1):
+    """env-steps/s of ``worlds`` vmapped worlds driven by the expert for ``steps`` control steps, the worlds
+    split over the first ``devices`` local devices."""
     config = EnvConfig(render=render, top_size_hw=(height, width), wrist_size_hw=(height, width), shadows=shadows)
     env = PickPlaceEnv(config)
     expert = ScriptedExpert()
+    mesh = world_mesh(devices)
+    if worlds % devices:
+        raise ValueError(f"--worlds {worlds} is not a multiple of --devices {devices}")
+    per_world = NamedSharding(mesh, PartitionSpec(WORLD_AXIS))
+
+    def on_worlds(tree):
+        return jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, per_world)
+                                      if x.ndim >= 1 and x.shape[0] == worlds else x, tree)
 
     @jax.jit
     def run(keys):
-        state = jax.vmap(env.reset)(keys)
+        state = on_worlds(jax.vmap(env.reset)(keys))
         start_qpos = state.data.qpos[0]
-        policy_state = expert.initial_state(worlds)
+        policy_state = on_worlds(expert.initial_state(worlds))
 
         def body(carry, _):
             state, policy_state = carry
             action, policy_state = expert.step(None, policy_state, state.obs)
-            return (jax.vmap(env.step)(state, action), policy_state), action
+            return (on_worlds(jax.vmap(env.step)(state, action)), on_worlds(policy_state)), action
 
         (state, _), actions = jax.lax.scan(body, (state, policy_state), None, length=steps)
         checksum = state.obs["observation.state"].sum()
@@ -58,19 +73,21 @@ def mjx_throughput(worlds: int, render: bool, steps: int, height: int, width: in
             checksum = checksum + state.obs["observation.images.top"].astype(jnp.float32).mean()
         return checksum, actions, start_qpos
 
-    keys = jax.random.split(jax.random.PRNGKey(0), worlds)
+    keys = jax.device_put(jax.random.split(jax.random.PRNGKey(0), worlds), per_world)
     start = time.perf_counter()
     jax.block_until_ready(run(keys))
     compile_s = time.perf_counter() - start
+    keys = jax.device_put(jax.random.split(jax.random.PRNGKey(1), worlds), per_world)
     start = time.perf_counter()
-    checksum, actions, start_qpos = jax.block_until_ready(run(jax.random.split(jax.random.PRNGKey(1), worlds)))
+    checksum, actions, start_qpos = jax.block_until_ready(run(keys))
     wall_s = time.perf_counter() - start
     env_steps_per_s = worlds * steps / wall_s
     record = {"benchmark": "sim", "backend": "mjx", "worlds": worlds, "render": render, "steps": steps,
               "substeps": config.substeps, "image_hw": [height, width] if render else None, "shadows": shadows,
               "env_steps_per_s": env_steps_per_s, "physics_steps_per_s": env_steps_per_s * config.substeps,
               "wall_s": wall_s, "compile_and_first_run_s": compile_s, "finite": bool(np.isfinite(checksum)),
-              "device": str(jax.devices()[0])}
+              "device": str(jax.devices()[0]), "devices": devices,
+              "env_steps_per_s_per_device": env_steps_per_s / devices}
     return record, (np.asarray(actions[:, 0]), np.asarray(start_qpos))
 
 
@@ -112,7 +129,7 @@ def cpu_throughput(replay, render: bool, height: int, width: int, min_steps: int
             "physics_steps_per_s": steps * substeps / wall_s, "wall_s": wall_s}
 
 
-def act_eval(episodes: int, batch_size: int, height: int, width: int, tiny: bool = False):
+def act_eval(episodes: int, batch_size: int, height: int, width: int, tiny: bool = False, devices: int = 1):
     """Wall time of ``evaluate`` for an ACT policy (LeRobot defaults, random init) over rendered episodes."""
     from jaxact.models.act import ACTConfig, init_act, make_act_policy
     from jaxact.sim import evaluate
@@ -129,12 +146,13 @@ def act_eval(episodes: int, batch_size: int, height: int, width: int, tiny: bool
     policy = make_act_policy(config, params, constants, stats)
     env_config = EnvConfig(top_size_hw=(height, width), wrist_size_hw=(height, width))
     start = time.perf_counter()
-    result = evaluate(policy, num_episodes=episodes, batch_size=batch_size, env_config=env_config)
+    result = evaluate(policy, num_episodes=episodes, batch_size=batch_size, env_config=env_config, devices=devices)
     wall_s = time.perf_counter() - start
     return {"benchmark": "sim_act_eval", "episodes": episodes, "batch_size": batch_size, "wall_s": wall_s,
             "first_batch_s": result.summary["first_batch_s"], "env_steps_per_s": result.summary["env_steps_per_s"],
             "n_action_steps": policy.execution.n_action_steps, "image_hw": [height, width],
-            "device": str(jax.devices()[0])}
+            "device": str(jax.devices()[0]), "devices": result.summary["num_devices"],
+            "worlds_per_batch": result.summary["worlds_per_batch"]}
 
 
 def main(argv=None):
@@ -149,7 +167,11 @@ def main(argv=None):
     parser.add_argument("--act-episodes", type=int, default=0)
     parser.add_argument("--act-batch", type=int, default=500)
     parser.add_argument("--act-tiny", action="store_true", help="a small ACT (CPU smoke runs)")
+    parser.add_argument("--devices", type=int, default=1,
+                        help="split the worlds over the first N local devices (worlds must be multiples of N)")
     args = parser.parse_args(argv)
+    if not 1 <= args.devices <= jax.local_device_count():
+        parser.error(f"--devices {args.devices}: this process sees {jax.local_device_count()} local device(s)")
 
     best = {False: 0.0, True: 0.0}
     replay = None
@@ -157,7 +179,7 @@ def main(argv=None):
         for worlds in args.worlds:
             try:
                 record, world0 = mjx_throughput(worlds, render, args.steps, args.height, args.width,
-                                                not args.no_shadows)
+                                                not args.no_shadows, args.devices)
             except Exception as err:  # e.g. out of device memory at the largest sizes: report and go on
                 _line({"benchmark": "sim", "backend": "mjx", "worlds": worlds, "render": render,
                        "error": f"{type(err).__name__}: {str(err)[:300]}"})
@@ -181,7 +203,7 @@ def main(argv=None):
             summary["speedup_render"] = best[True] / cpu[True]["env_steps_per_s"]
     _line(summary)
     if args.act_episodes:
-        _line(act_eval(args.act_episodes, args.act_batch, args.height, args.width, args.act_tiny))
+        _line(act_eval(args.act_episodes, args.act_batch, args.height, args.width, args.act_tiny, args.devices))
 
 
 if __name__ == "__main__":
