@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import shutil
 import sys
@@ -233,10 +232,6 @@ def main(argv=None) -> int:
                                      eval_batch_size=args.eval_batch_size, seed=args.seed)
     except ValueError as err:
         parser.error(str(err))
-    if importlib.util.find_spec("matplotlib") is None:
-        # jaxact.models.train.fit draws loss.png with matplotlib at the end of training: say so before the run.
-        sys.exit("quickstart: matplotlib is not installed; the training loop's loss plot needs it "
-                 "(pip install -e '.[plots]')")
     out_dir = args.out
     if out_dir.exists() and any(out_dir.iterdir()):
         if not args.overwrite:
