@@ -56,10 +56,7 @@ def main(argv=None) -> dict:
                            image_size=tuple(args.image_size) if args.image_size else None,
                            backbone_weights=args.backbone_weights, cache_dir=args.cache_dir, resume=args.resume,
                            progress=not args.no_progress)
-    result = trained.fit
-    summary = {"steps": result.step, "stopped_early": result.stopped_early, "best_step": result.best_step,
-               "best_val_mae": result.best_val_mae, "policy": str(trained.policy_dir), "run_dir": str(trained.run_dir),
-               "split": {name: episodes.tolist() for name, episodes in trained.split.items()}}
+    summary = trained.summary()
     print(json.dumps(summary))
     return summary
 

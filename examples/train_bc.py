@@ -51,10 +51,7 @@ def main(argv=None) -> dict:
                            split=split_from_args(args.split), split_seed=args.seed, image_size=image_size,
                            backbone_weights=args.backbone_weights, cache_dir=args.cache_dir, resume=args.resume,
                            progress=not args.no_progress)
-    result = trained.fit
-    summary = {"steps": result.step, "stopped_early": result.stopped_early, "best_step": result.best_step,
-               "best_val_mae": result.best_val_mae, "policy": str(trained.policy_dir), "run_dir": str(trained.run_dir),
-               "split": {name: episodes.tolist() for name, episodes in trained.split.items()}}
+    summary = trained.summary()
     print(json.dumps(summary))
     return summary
 

@@ -151,12 +151,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                            train_config=train_config, split=args.split, split_seed=args.split_seed,
                            image_size=args.image_size, backbone_weights=args.backbone_weights,
                            resume=args.resume, progress=not args.quiet)
-    report = {"run_dir": str(trained.run_dir), "policy_dir": str(trained.policy_dir),
-              "steps": trained.fit.step, "stopped_early": trained.fit.stopped_early,
-              "best_step": trained.fit.best_step, "best_val_mae": trained.fit.best_val_mae,
-              "split": {k: v.tolist() for k, v in trained.split.items()},
-              "metrics": str(trained.run_dir / "metrics.jsonl")}
-    print(json.dumps(report, indent=2))
+    print(json.dumps(trained.summary(), indent=2))
     return 0
 
 

@@ -141,6 +141,13 @@ class TrainedPolicy:
     model_config: Any
     norm_stats: dict
 
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready report of the run: folders, steps, early stopping, best step and val MAE, the split."""
+        return {"run_dir": str(self.run_dir), "policy": str(self.policy_dir), "steps": self.fit.step,
+                "stopped_early": self.fit.stopped_early, "best_step": self.fit.best_step,
+                "best_val_mae": self.fit.best_val_mae, "metrics": str(self.run_dir / "metrics.jsonl"),
+                "split": {name: episodes.tolist() for name, episodes in self.split.items()}}
+
 
 def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, model_type: str = "act",
                  model_overrides: Mapping[str, Any] | None = None, train_config=None,
