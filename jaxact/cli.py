@@ -221,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--control-hz", type=float, default=env_defaults.control_hz,
                          help="control and dataset rate in Hz")
     collect.add_argument("--task", default=DEFAULT_TASK, help="task string stored with every frame")
-    collect.add_argument("--codec", default="libsvtav1", choices=("libsvtav1", "h264", "hevc"), help="video codec")
+    collect.add_argument("--codec", default="libsvtav1", choices=("libsvtav1", "h264"), help="video codec")
     collect.add_argument("--keep-failed", action="store_true", help="also write episodes the expert did not complete")
     collect.add_argument("--max-attempts", type=int, default=None,
                          help="episodes to try at most (default 2 x episodes + batch size)")
