@@ -16,6 +16,9 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   ``resnet.max_pool_3x3_s2``: what the custom max-pool backward buys.
 * ``no_attn_dropout``: ``new`` without dropout on the attention probabilities (so cuDNN flash attention runs in
   training too): what that would buy; it changes LeRobot's training recipe, so it is not the default.
+* ``xla_attention``: ``new`` with the attention-probability dropout as ``nn.Dropout`` on stored probabilities,
+  differentiated by JAX (``MultiheadAttention(hashed_dropout=False)``), instead of
+  :mod:`jaxact.models.attention`'s hashed mask and recomputing backward pass: what that module buys.
 * ``s2d_conv1``: ``new`` with the 3-channel 7x7 stem conv run as a 4x4 conv over a space-to-depth input
   (:func:`space_to_depth_conv1`, exact algebra): what that would buy.
 * ``parts``: backbone only (ResNet-18 forward + backward over the 2B camera images, bf16) and the optimizer
@@ -42,7 +45,7 @@ REPO = Path(__file__).resolve().parents[1]
 CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
-PARTS = ("new", "baseline", "jax_maxpool", "no_attn_dropout", "s2d_conv1", "parts")
+PARTS = ("new", "baseline", "jax_maxpool", "no_attn_dropout", "xla_attention", "s2d_conv1", "parts")
 
 
 def space_to_depth_conv1(resnet):
@@ -140,7 +143,7 @@ def _classify(name: str) -> str:
     return "other"
 
 
-def _trace_summary(run_steps, steps: int, trace_dir: str) -> dict:
+def _trace_summary(run_steps, steps: int, trace_dir: str, dump_dir: str | None = None) -> dict:
     """Device time per step by kernel class and the 25 costliest kernels, from a jax.profiler trace."""
     import glob
 
@@ -170,6 +173,11 @@ def _trace_summary(run_steps, steps: int, trace_dir: str) -> dict:
     for name, (ns, _) in kernels.items():
         by_class[_classify(name)] = by_class.get(_classify(name), 0.0) + ns
     per_step = lambda ns: round(ns / steps / 1e6, 4)  # noqa: E731
+    if dump_dir:  # every kernel, for offline attribution against the dumped HLO
+        Path(dump_dir).mkdir(parents=True, exist_ok=True)
+        table = [[name, per_step(ns), count / steps] for name, (ns, count) in
+                 sorted(kernels.items(), key=lambda kv: -kv[1][0])]
+        (Path(dump_dir) / "act_step_kernels.json").write_text(json.dumps(table))
     top = sorted(kernels.items(), key=lambda kv: -kv[1][0])[:25]
     top_ops = sorted(ops.items(), key=lambda kv: -kv[1])[:25]
     return {"device_ms_per_step_total": per_step(sum(v[0] for v in kernels.values())),
@@ -187,6 +195,13 @@ def run_train_step(args, part: str) -> dict:
         resnet.max_pool_3x3_s2 = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
     if part == "s2d_conv1":
         resnet.conv_frozen_bn = space_to_depth_conv1(resnet)
+    if part == "xla_attention":
+        class StoredProbabilityDropout(act.MultiheadAttention):
+            def __post_init__(self):
+                object.__setattr__(self, "hashed_dropout", False)
+                super().__post_init__()
+
+        act.MultiheadAttention = StoredProbabilityDropout
     if part == "no_attn_dropout":
         class NoProbabilityDropout(act.MultiheadAttention):
             def __post_init__(self):
@@ -204,6 +219,12 @@ def run_train_step(args, part: str) -> dict:
     start = time.perf_counter()
     compiled = step.jitted.lower(state, batch).compile()
     compile_s = time.perf_counter() - start
+    if args.dump_dir and part in ("new", "s2d_conv1"):  # the optimised HLO: maps trace kernel names to source ops
+        import gzip
+
+        Path(args.dump_dir).mkdir(parents=True, exist_ok=True)
+        with gzip.open(Path(args.dump_dir) / f"act_step_{part}.hlo.txt.gz", "wt") as f:
+            f.write(compiled.as_text())
 
     def one(carry, b):
         new_state, metrics = compiled(carry[0], b)
@@ -223,7 +244,7 @@ def run_train_step(args, part: str) -> dict:
             holder["state"] = s
 
         try:
-            result["trace"] = _trace_summary(run_steps, args.trace_steps, "/tmp/act_profile_trace")
+            result["trace"] = _trace_summary(run_steps, args.trace_steps, "/tmp/act_profile_trace", args.dump_dir)
         except Exception as err:  # the timing above stands; say why the trace is missing
             result["trace_error"] = f"{type(err).__name__}: {err}"[:500]
     return result
@@ -287,6 +308,7 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline-root", default=str(REPO / ".baseline"))
     parser.add_argument("--budget-s", type=float, default=270.0, help="start no part after this many seconds")
     parser.add_argument("--child-timeout-s", type=float, default=240.0, help="kill a part after this long")
+    parser.add_argument("--dump-dir", help="write the optimised HLO of the step and the full kernel table here")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     raw = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(raw)

@@ -175,7 +175,7 @@ def main(argv=None):
 
     best = {False: 0.0, True: 0.0}
     replay = None
-    for render in ([False] if args.physics_only else [False, True]):
+    for render in ([False] if args.physics_only else [True, False]):  # rendered first: the headline figure
         for worlds in args.worlds:
             try:
                 record, world0 = mjx_throughput(worlds, render, args.steps, args.height, args.width,

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, IMAGENET_MEAN, IMAGENET_STD, OBS_STATE
+from jaxact.models import attention
 from jaxact.models.policy import (
     NORM_EPS,
     Execution,
@@ -330,6 +331,7 @@ class MultiheadAttention(nn.Module):
     dropout: float = 0.0
     xavier_out: bool = True
     dtype: Any = jnp.float32
+    hashed_dropout: bool = True  # False: nn.Dropout on stored probabilities (plain autodiff; benchmarks compare)
 
     @nn.compact
     def __call__(self, query, key, value, key_mask=None, deterministic: bool = True):
@@ -353,6 +355,11 @@ class MultiheadAttention(nn.Module):
                 out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
             except (NotImplementedError, RuntimeError, ValueError):  # this cuDNN / shape lacks it: XLA path below
                 out = None
+        if out is None and self.dropout > 0.0 and not deterministic and self.hashed_dropout:
+            # Training: dropout on the probabilities with a hashed keep mask and a recomputing backward pass
+            # (jaxact.models.attention): no stored probabilities or masks, no separate random tensor.
+            seed = jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32)
+            out = attention.attention(q, k, v, key_mask, seed, self.dropout)
         if out is None:
             scores = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32)
             if key_mask is not None:
