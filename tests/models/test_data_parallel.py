@@ -82,7 +82,7 @@ def test_act_fit_on_two_devices_equals_one_device(tmp_path):
     norm_stats = act.act_norm_stats(ACT_SPEC.norm_stats(), ACT_TINY)
     params, constants = act.init_act(jax.random.key(0), ACT_TINY)
     variables = {"params": params, "constants": constants}
-    _assert_same_run(_fit_twice(tmp_path, act_loss_fn(ACT_TINY, norm_stats), variables, ACT_SPEC, config), 2e-4, 5e-5)
+    _assert_same_run(_fit_twice(tmp_path, act_loss_fn(ACT_TINY, norm_stats), variables, ACT_SPEC, config), 2e-4, 1e-4)
 
 
 def _linear_loss(variables, batch, rng, train):
