@@ -69,6 +69,9 @@ def space_to_depth_conv1(resnet):
         hp, wp = 2 * (ho + 3), 2 * (wo + 3)
         xp = jnp.pad(x.astype(dtype), ((0, 0), (padding, hp - h - padding), (padding, wp - w - padding), (0, 0)))
         xs = xp.reshape(n, hp // 2, 2, wp // 2, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hp // 2, wp // 2, 4 * c)
+        extra = -(4 * c) % 8  # zero channels up to a multiple of 8 (cuDNN's 16-bit tensor-core layout)
+        xs = jnp.pad(xs, ((0, 0), (0, 0), (0, 0), (0, extra)))
+        folded = jnp.pad(folded, ((0, 0), (0, 0), (0, extra), (0, 0)))
         y = jax.lax.conv_general_dilated(xs, folded.astype(dtype), (1, 1), "VALID",
                                          dimension_numbers=("NHWC", "HWIO", "NHWC"))
         return y + shift.astype(dtype)
@@ -194,7 +197,7 @@ def run_train_step(args, part: str) -> dict:
 
         resnet.max_pool_3x3_s2 = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
     if part == "s2d_conv1":
-        resnet.conv_frozen_bn = space_to_depth_conv1(resnet)
+        resnet.STEM_SPACE_TO_DEPTH = True
     if part == "xla_attention":
         class StoredProbabilityDropout(act.MultiheadAttention):
             def __post_init__(self):

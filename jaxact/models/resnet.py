@@ -92,10 +92,39 @@ def conv_frozen_bn(x: jax.Array, features: int, kernel: int, stride: int, paddin
     weights = _ConvKernel(features, kernel, param_dtype, name=conv_name)(x.shape[-1])
     scale, shift = FrozenBatchNorm(dtype=dtype, name=bn_name).affine(features)
     folded = (weights.astype(jnp.float32) * scale).astype(dtype)
+    if STEM_SPACE_TO_DEPTH and (kernel, stride) == (7, 2):
+        return stride2_conv_as_space_to_depth(x.astype(dtype), folded, padding) + shift.astype(dtype)
     y = jax.lax.conv_general_dilated(
         x.astype(dtype), folded, window_strides=(stride, stride), padding=((padding, padding), (padding, padding)),
         dimension_numbers=("NHWC", "HWIO", "NHWC"))
     return y + shift.astype(dtype)
+
+
+STEM_SPACE_TO_DEPTH = False  # run the 7x7 / stride-2 stem conv as stride2_conv_as_space_to_depth
+
+
+def stride2_conv_as_space_to_depth(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
+    """A k x k, stride-2 conv (NHWC x HWIO, symmetric ``padding``) computed as a ceil(k/2)-square, stride-1 conv
+    over a 2 x 2 space-to-depth view of the padded input: the same products, summed in another order.
+
+    x (N, H, W, C), kernel (k, k, C, O) -> (N, Ho, Wo, O) with Ho = (H + 2 padding - k) // 2 + 1. The 3-channel
+    stem of ResNet-18 becomes a 16-channel (12 padded to a multiple of 8) conv, which tensor cores run well.
+    """
+    n, h, w, c = x.shape
+    k, out_features = kernel.shape[0], kernel.shape[-1]
+    half = (k + 1) // 2
+    kernel = jnp.pad(kernel, ((0, 2 * half - k), (0, 2 * half - k), (0, 0), (0, 0)))  # (2 half, 2 half, C, O)
+    kernel = kernel.reshape(half, 2, half, 2, c, out_features).transpose(0, 2, 1, 3, 4, 5)
+    kernel = kernel.reshape(half, half, 4 * c, out_features)
+    ho, wo = (h + 2 * padding - k) // 2 + 1, (w + 2 * padding - k) // 2 + 1
+    hp, wp = 2 * (ho + half - 1), 2 * (wo + half - 1)
+    x = jnp.pad(x, ((0, 0), (padding, max(hp - h - padding, 0)), (padding, max(wp - w - padding, 0)), (0, 0)))
+    x = x[:, :hp, :wp]
+    x = x.reshape(n, hp // 2, 2, wp // 2, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hp // 2, wp // 2, 4 * c)
+    extra = -(4 * c) % 8
+    x = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, extra)))
+    kernel = jnp.pad(kernel, ((0, 0), (0, 0), (0, extra), (0, 0)))
+    return jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
 class _ConvKernel(nn.Module):

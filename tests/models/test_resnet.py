@@ -233,6 +233,31 @@ def test_folded_conv_bn_equals_conv_then_frozen_bn_and_keeps_the_layout():
     np.testing.assert_allclose(grad, want_grad, rtol=1e-4, atol=1e-4 * float(jnp.abs(want_grad).max()))
 
 
+@pytest.mark.parametrize("height, width", [(48, 64), (47, 63), (30, 41)])
+def test_stride2_conv_as_space_to_depth_equals_the_direct_conv(height, width):
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(2, height, width, 3)), jnp.float32)
+    kernel = jnp.asarray(rng.normal(size=(7, 7, 3, 8)), jnp.float32)
+    direct = jax.lax.conv_general_dilated(x, kernel, (2, 2), ((3, 3), (3, 3)),
+                                          dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    np.testing.assert_allclose(resnet.stride2_conv_as_space_to_depth(x, kernel, 3), direct, atol=5e-5)
+    grads = [jax.grad(lambda k, f=f: jnp.sum(jnp.tanh(f(k))))(kernel) for f in (
+        lambda k: resnet.stride2_conv_as_space_to_depth(x, k, 3),
+        lambda k: jax.lax.conv_general_dilated(x, k, (2, 2), ((3, 3), (3, 3)),
+                                               dimension_numbers=("NHWC", "HWIO", "NHWC")))]
+    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-4, atol=1e-4)
+
+
+def test_resnet_with_the_space_to_depth_stem_keeps_its_output(monkeypatch):
+    model = resnet.ResNet18()
+    images = jnp.asarray(np.random.default_rng(2).random((2, 48, 64, 3)), jnp.float32)
+    variables = model.init(jax.random.key(0), images)
+    monkeypatch.setattr(resnet, "STEM_SPACE_TO_DEPTH", False)
+    direct = model.apply(variables, images)
+    monkeypatch.setattr(resnet, "STEM_SPACE_TO_DEPTH", True)
+    np.testing.assert_allclose(model.apply(variables, images), direct, rtol=1e-4, atol=1e-5)
+
+
 def test_max_pool_backward_gives_each_window_gradient_to_its_first_maximum():
     import flax.linen as nn
 
