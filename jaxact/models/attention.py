@@ -124,8 +124,9 @@ def _attention_bwd(rate, has_mask, residuals, d_out):
     d_v = jnp.einsum("bhqk,bqhd->bkhd", dropped.astype(v.dtype), d_out, preferred_element_type=jnp.float32)
     d_dropped = jnp.einsum("bqhd,bkhd->bhqk", d_out, v, preferred_element_type=jnp.float32)
     d_probs = _dropped(d_dropped, seed, rate)
-    # sum_k probs * d_probs == sum_k dropped * d_dropped == <d_out, out> per (b, q, h): no (B, H, Q, K) reduction.
-    row_dot = jnp.einsum("bqhd,bqhd->bhq", d_out.astype(jnp.float32), out.astype(jnp.float32))[..., None]
+    # Softmax backward. sum_k probs * d_probs also equals <d_out, out> per (b, q, h) (flash attention's shortcut),
+    # but summed this way each row of d_scores sums to 0 up to one rounding, as plain autodiff's does.
+    row_dot = jnp.sum(probs * d_probs, axis=-1, keepdims=True)
     d_scores = (probs * (d_probs - row_dot)).astype(q.dtype)
     d_q = jnp.einsum("bhqk,bkhd->bqhd", d_scores, k, preferred_element_type=jnp.float32)
     d_k = jnp.einsum("bhqk,bqhd->bkhd", d_scores, q, preferred_element_type=jnp.float32)

@@ -78,11 +78,15 @@ def test_bc_fit_on_two_devices_equals_one_device(tmp_path):
 
 def test_act_fit_on_two_devices_equals_one_device(tmp_path):
     # ACT trains with dropout and VAE noise: both devices draw them for the global batch as one device does.
-    config = TrainConfig.act_study(batch_size=4, steps=3, log_every=1, save_every=100, lr=1e-3, backbone_lr=1e-3)
+    # adam_eps 1e-4: Adam's first steps move every parameter by ~lr * sign(g) however small g is, so elements whose
+    # gradient nearly cancels would turn the ~1e-6 relative rounding difference of two partial sums into a full
+    # step; a larger eps keeps such updates proportional to g and the comparison tight.
+    config = TrainConfig.act_study(batch_size=4, steps=3, log_every=1, save_every=100, lr=1e-3, backbone_lr=1e-3,
+                                   adam_eps=1e-4)
     norm_stats = act.act_norm_stats(ACT_SPEC.norm_stats(), ACT_TINY)
     params, constants = act.init_act(jax.random.key(0), ACT_TINY)
     variables = {"params": params, "constants": constants}
-    _assert_same_run(_fit_twice(tmp_path, act_loss_fn(ACT_TINY, norm_stats), variables, ACT_SPEC, config), 2e-4, 1e-4)
+    _assert_same_run(_fit_twice(tmp_path, act_loss_fn(ACT_TINY, norm_stats), variables, ACT_SPEC, config), 2e-4, 5e-5)
 
 
 def _linear_loss(variables, batch, rng, train):
