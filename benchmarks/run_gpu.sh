@@ -33,6 +33,8 @@ for what in "$@"; do case $what in
   sim-main) run sim timeout 270 python3 benchmarks/sim.py --worlds 1 4096 --act-episodes 1000 --act-batch 500 ;;
   profile) run act_profile timeout 270 python3 benchmarks/act_profile.py --parts new s2d_conv1 --steps 30 \
              --budget-s 130 --child-timeout-s 125 --dump-dir "$OUT/profile" ;;
+  train-stems) run train_step timeout 160 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16
+               run train_step_direct_stem timeout 100 python3 benchmarks/train_step.py --dtypes bfloat16 --stem direct --no-predict ;;
   sim-short) run sim timeout 140 python3 benchmarks/sim.py --worlds 4096 --act-episodes 1000 --act-batch 500 ;;
   tests)  run tests timeout 300 python3 -m pytest -q -x -p no:cacheprovider tests/models tests/sim/test_render.py ;;
 esac; done

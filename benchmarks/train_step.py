@@ -263,6 +263,8 @@ def main(argv=None) -> int:
     parser.add_argument("--lerobot-python", help="the Python that has torch + lerobot (default: this one)")
     parser.add_argument("--in-process", action="store_true",
                         help="run the jaxact dtypes in this process (their peak memory then accumulates)")
+    parser.add_argument("--stem", choices=("space_to_depth", "direct"),
+                        help="how ResNet-18's 7x7/2 stem conv runs (default: the library's, resnet.STEM_SPACE_TO_DEPTH)")
     parser.add_argument("--child-dtype", help=argparse.SUPPRESS)  # one jaxact dtype in a fresh process
     parser.add_argument("--child-devices", type=int, help=argparse.SUPPRESS)  # ... on this many devices
     raw_argv = list(sys.argv[1:] if argv is None else argv)
@@ -357,15 +359,18 @@ def bench_jaxact_child(args, dtype: str, num_devices: int) -> dict:
         return {"skipped": f"{num_devices} devices asked, {jax.local_device_count()} local "
                            f"{jax.local_devices()[0].device_kind} device(s)"}
 
-    from jaxact.models import act
+    from jaxact.models import act, resnet
 
+    if args.stem:
+        resnet.STEM_SPACE_TO_DEPTH = args.stem == "space_to_depth"
     config = act.ACTConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, image_keys=CAMERA_KEYS,
                            image_shapes=(args.image_size, args.image_size), **(TINY_OVERRIDES if args.tiny else {}))
     norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
                                      "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
     device = jax.local_devices()[0]
     result = bench_jaxact(args, config, dtype, norm_stats, num_devices)
-    result.update(local_devices=jax.local_device_count(), device=device.device_kind, platform=device.platform, jax=jax.__version__, config={
+    result.update(stem="space_to_depth" if resnet.STEM_SPACE_TO_DEPTH else "direct",
+                  local_devices=jax.local_device_count(), device=device.device_kind, platform=device.platform, jax=jax.__version__, config={
         "dim_model": config.dim_model, "chunk_size": config.chunk_size, "cameras": len(config.image_keys),
         "image_size": list(args.image_size), "batch_per_device": args.batch, "params": act.count_params(config)})
     return result

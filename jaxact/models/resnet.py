@@ -100,7 +100,9 @@ def conv_frozen_bn(x: jax.Array, features: int, kernel: int, stride: int, paddin
     return y + shift.astype(dtype)
 
 
-STEM_SPACE_TO_DEPTH = False  # run the 7x7 / stride-2 stem conv as stride2_conv_as_space_to_depth
+# Run the 7x7 / stride-2 stem conv as stride2_conv_as_space_to_depth (16 input channels instead of 3: tensor
+# cores, no cuDNN channel-padding pass); False: the direct conv. Same function, float rounding aside.
+STEM_SPACE_TO_DEPTH = True
 
 
 def stride2_conv_as_space_to_depth(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
