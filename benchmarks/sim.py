@@ -203,7 +203,11 @@ def main(argv=None):
             summary["speedup_render"] = best[True] / cpu[True]["env_steps_per_s"]
     _line(summary)
     if args.act_episodes:
-        _line(act_eval(args.act_episodes, args.act_batch, args.height, args.width, args.act_tiny, args.devices))
+        try:
+            _line(act_eval(args.act_episodes, args.act_batch, args.height, args.width, args.act_tiny, args.devices))
+        except Exception as err:  # the throughput lines above stand
+            _line({"benchmark": "sim_act_eval", "episodes": args.act_episodes,
+                   "error": f"{type(err).__name__}: {str(err)[:400]}"})
 
 
 if __name__ == "__main__":

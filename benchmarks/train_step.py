@@ -143,7 +143,10 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -
         result["mfu_peak_flops_per_device"] = peak
     result["num_devices"] = num_devices
     if not args.no_predict and num_devices == min(args.devices):
-        result.update(bench_predict(args, cfg, params, constants, norm_stats))
+        try:  # the train-step figures above stand even if inference fails on this stack
+            result.update(bench_predict(args, cfg, params, constants, norm_stats))
+        except Exception as err:
+            result["predict_error"] = f"{type(err).__name__}: {str(err)[:400]}"
     return result
 
 
