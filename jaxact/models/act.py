@@ -315,7 +315,20 @@ def _use_cudnn_attention(dtype, head_dim: int) -> bool:
     float32 (the LeRobot parity mode) and CPU keep the explicit softmax(q k^T) v path.
     """
     return (jax.default_backend() == "gpu" and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
-            and head_dim % 8 == 0 and head_dim <= 128)
+            and head_dim % 8 == 0 and head_dim <= 128 and _cudnn_attention_runs(jnp.dtype(dtype).name, head_dim))
+
+
+@functools.lru_cache(maxsize=None)
+def _cudnn_attention_runs(dtype_name: str, head_dim: int) -> bool:
+    """Compile and run cuDNN attention once on a tiny masked input (some cuDNN / driver / card combinations
+    refuse it only at compile time, which the caller's trace-time fallback cannot catch)."""
+    try:
+        x = jnp.ones((1, 3, 2, head_dim), dtype_name)
+        mask = jnp.array([True, True, False])[None, None, None, :]
+        out = jax.jit(lambda q: jax.nn.dot_product_attention(q, q, q, mask=mask, implementation="cudnn"))(x)
+        return bool(jnp.isfinite(out.astype(jnp.float32)).all())
+    except Exception:  # noqa: BLE001 - any refusal means: use the XLA path
+        return False
 
 
 class MultiheadAttention(nn.Module):
