@@ -88,3 +88,37 @@ def test_expert_picks_places_and_returns_home_in_mjx():
     assert result["full"]["successes"] == EXPERT_EPISODES, result.table()
     for row in result.episodes:
         assert row["pick_step"] < row["place_step"] < row["home_step"] <= result.summary["num_steps"]
+
+
+def _primitives(jaxpr) -> set[str]:
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for value in eqn.params.values():
+            for item in value if isinstance(value, (tuple, list)) else (value,):
+                inner = getattr(item, "jaxpr", None)  # ClosedJaxpr.jaxpr or a Jaxpr's own eqns
+                if inner is not None or hasattr(item, "eqns"):
+                    names |= _primitives(item if inner is None else getattr(inner, "jaxpr", inner))
+    return names
+
+
+def test_waypoint_interpolation_is_smoothstep_between_waypoints_without_a_loop():
+    """targets_at equals the searchsorted formulation at every time, and traces to no while loop: a dynamic slice
+    indexed by a loop's result inside the rollout scan does not compile on XLA:GPU (openxla/xla#49299)."""
+    policy = ScriptedExpert()
+    times = jnp.asarray(policy.waypoint_times_s)
+    plan = jnp.asarray(np.random.default_rng(0).normal(size=(3, len(times), 6)), jnp.float32)
+
+    def searchsorted_reference(time_s):
+        segment = jnp.clip(jnp.searchsorted(times, time_s, side="right") - 1, 0, len(times) - 2)
+        u = jnp.clip((time_s - times[segment]) / (times[segment + 1] - times[segment]), 0.0, 1.0)
+        u = u * u * (3.0 - 2.0 * u)
+        return plan[:, segment] + u * (plan[:, segment + 1] - plan[:, segment])
+
+    for time_s in [*np.linspace(-0.5, float(times[-1]) + 1.0, 61), *policy.waypoint_times_s]:
+        np.testing.assert_allclose(policy.targets_at(plan, jnp.float32(time_s)),
+                                   searchsorted_reference(jnp.float32(time_s)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(policy.targets_at(plan, times[0]), plan[:, 0], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(policy.targets_at(plan, times[-1] + 5.0), plan[:, -1], rtol=1e-6, atol=1e-7)
+    jaxpr = jax.make_jaxpr(policy.targets_at)(plan, jnp.float32(1.0)).jaxpr
+    assert not _primitives(jaxpr) & {"while", "scan"}, _primitives(jaxpr)
