@@ -25,7 +25,7 @@ run() {  # name, command...
 }
 for what in "$@"; do case $what in
   train)  run train_step timeout 330 python3 benchmarks/train_step.py --lerobot ;;
-  train-bf16) run train_step timeout 150 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16 ;;
+  train-bf16) run train_step timeout 260 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16 ;;
   render) run render timeout 120 python3 benchmarks/render.py --worlds 1 64 512 4096 --height 96 --width 128 ;;
   sim)    run sim timeout 220 python3 benchmarks/sim.py --worlds 1 512 4096 --act-episodes 1000 --act-batch 500 ;;
   loader) run loader timeout 170 python3 benchmarks/loader.py --gpu-host ;;
@@ -33,7 +33,7 @@ for what in "$@"; do case $what in
   sim-main) run sim timeout 270 python3 benchmarks/sim.py --worlds 1 4096 --act-episodes 1000 --act-batch 500 ;;
   profile) run act_profile timeout 270 python3 benchmarks/act_profile.py --parts new s2d_conv1 --steps 30 \
              --budget-s 130 --child-timeout-s 125 --dump-dir "$OUT/profile" ;;
-  train-stems) run train_step timeout 160 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16
+  train-stems) run train_step timeout 260 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16
                run train_step_direct_stem timeout 100 python3 benchmarks/train_step.py --dtypes bfloat16 --stem direct --no-predict ;;
   sim-short) run sim timeout 140 python3 benchmarks/sim.py --worlds 4096 --act-episodes 1000 --act-batch 500 ;;
   tests)  run tests timeout 300 python3 -m pytest -q -x -p no:cacheprovider tests/models tests/sim/test_render.py ;;

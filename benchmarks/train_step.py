@@ -352,7 +352,11 @@ def run_child(python: str, argv: list[str], what: str) -> dict:
     lines = [line for line in child.stdout.splitlines() if line.startswith("{")]
     if child.returncode != 0 or not lines:
         raise SystemExit(f"{what} benchmark failed (exit {child.returncode}):\n{child.stderr[-4000:]}")
-    return json.loads(lines[-1])
+    result = json.loads(lines[-1])
+    # Each part as soon as it is measured (a run cut short by a time limit keeps what it finished); the summary
+    # line at the end is the one to quote.
+    print(json.dumps({"benchmark": "act_train_step_part", "part": what, **result}), flush=True)
+    return result
 
 
 def bench_jaxact_child(args, dtype: str, num_devices: int) -> dict:
