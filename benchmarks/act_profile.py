@@ -25,6 +25,9 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   only (clip + AdamW update over the fp32 params).
 
 The batch lives on the device before timing (host-to-device copies are not in the timed steps).
+``--dump-dir D`` also writes the optimised HLO of the step and the full kernel table there;
+``python benchmarks/attribute_kernels.py D`` then splits the trace's time by model scope and pass.
+
 A wall-clock budget (``--budget-s``) stops starting new parts; ``--child-timeout-s`` bounds each one (a full
 step compiles in ~60 s on an H100).
 """
