@@ -10,7 +10,7 @@ An env step is one 10 Hz control step (20 physics steps of 5 ms) of the scripted
 they do in evaluation. The CPU baseline replays the same expert actions in C MuJoCo (``mj_step``, one thread)
 and renders both cameras with ``mujoco.Renderer`` (set ``MUJOCO_GL=egl`` or ``osmesa``) in the same run.
 ``--act-episodes N`` also times ``jaxact.sim.evaluate`` of an ACT policy (LeRobot's default config, random
-weights: speed only) over N rendered episodes. ``--devices N`` splits the worlds of every MJX run (and the ACT
+weights: speed only) over N rendered episodes (``--act-only``: just that). ``--devices N`` splits the worlds of every MJX run (and the ACT
 evaluation, through ``evaluate(devices=N)``) over the first N local devices (``jaxact.sim.evaluate.world_mesh``);
 a world count that is not a multiple of N is reported as an error line.
 
@@ -167,12 +167,18 @@ def main(argv=None):
     parser.add_argument("--act-episodes", type=int, default=0)
     parser.add_argument("--act-batch", type=int, default=500)
     parser.add_argument("--act-tiny", action="store_true", help="a small ACT (CPU smoke runs)")
+    parser.add_argument("--act-only", action="store_true", help="only the ACT evaluation (needs --act-episodes)")
     parser.add_argument("--devices", type=int, default=1,
                         help="split the worlds over the first N local devices (worlds must be multiples of N)")
     args = parser.parse_args(argv)
     if not 1 <= args.devices <= jax.local_device_count():
         parser.error(f"--devices {args.devices}: this process sees {jax.local_device_count()} local device(s)")
 
+    if args.act_only:
+        if not args.act_episodes:
+            parser.error("--act-only needs --act-episodes N")
+        _line(act_eval(args.act_episodes, args.act_batch, args.height, args.width, args.act_tiny, args.devices))
+        return
     best = {False: 0.0, True: 0.0}
     replay = None
     for render in ([False] if args.physics_only else [True, False]):  # rendered first: the headline figure
