@@ -16,11 +16,11 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   ``resnet.max_pool_3x3_s2``: what the custom max-pool backward buys.
 * ``no_attn_dropout``: ``new`` without dropout on the attention probabilities (so cuDNN flash attention runs in
   training too): what that would buy; it changes LeRobot's training recipe, so it is not the default.
-* ``xla_attention``: ``new`` with the attention-probability dropout as ``nn.Dropout`` on stored probabilities,
-  differentiated by JAX (``MultiheadAttention(hashed_dropout=False)``), instead of
-  :mod:`jaxact.models.attention`'s hashed mask and recomputing backward pass: what that module buys.
-* ``s2d_conv1``: ``new`` with the 3-channel 7x7 stem conv run as a 4x4 conv over a space-to-depth input
-  (:func:`space_to_depth_conv1`, exact algebra): what that would buy.
+* ``xla_attention``: ``new`` with the attention-probability dropout as a stored RngBitGenerator mask on
+  ``attention.reference_attention``, differentiated by JAX (stored probabilities and masks), instead of
+  :func:`jaxact.models.attention.attention`'s hashed mask and recomputing backward pass: what that buys.
+* ``direct_stem``: ``new`` with the 7x7 stem conv run directly on the 3-channel input
+  (``resnet.STEM_SPACE_TO_DEPTH = False``) instead of over the space-to-depth input: what that buys.
 * ``parts``: backbone only (ResNet-18 forward + backward over the 2B camera images, bf16) and the optimizer
   only (clip + AdamW update over the fp32 params).
 
@@ -48,38 +48,7 @@ REPO = Path(__file__).resolve().parents[1]
 CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
-PARTS = ("new", "baseline", "jax_maxpool", "no_attn_dropout", "xla_attention", "s2d_conv1", "parts")
-
-
-def space_to_depth_conv1(resnet):
-    """A ``conv_frozen_bn`` that runs the 7x7 / stride-2 stem conv as a 4x4 / stride-1 conv over a 2x2
-    space-to-depth input (12 channels instead of 3; the kernel zero-padded to 8x8): the same products summed in
-    another order. Other convs are unchanged. Returns the function to install as ``resnet.conv_frozen_bn``."""
-    import jax
-    import jax.numpy as jnp
-
-    original = resnet.conv_frozen_bn
-
-    def conv(x, features, kernel, stride, padding, conv_name, bn_name, dtype=jnp.float32, param_dtype=jnp.float32):
-        if (kernel, stride) != (7, 2):
-            return original(x, features, kernel, stride, padding, conv_name, bn_name, dtype, param_dtype)
-        n, h, w, c = x.shape
-        weights = resnet._ConvKernel(features, kernel, param_dtype, name=conv_name)(c)
-        scale, shift = resnet.FrozenBatchNorm(dtype=dtype, name=bn_name).affine(features)
-        folded = jnp.pad(weights.astype(jnp.float32) * scale, ((0, 1), (0, 1), (0, 0), (0, 0)))  # (8, 8, c, o)
-        folded = folded.reshape(4, 2, 4, 2, c, features).transpose(0, 2, 1, 3, 4, 5).reshape(4, 4, 4 * c, features)
-        ho, wo = (h + 2 * padding - kernel) // 2 + 1, (w + 2 * padding - kernel) // 2 + 1
-        hp, wp = 2 * (ho + 3), 2 * (wo + 3)
-        xp = jnp.pad(x.astype(dtype), ((0, 0), (padding, hp - h - padding), (padding, wp - w - padding), (0, 0)))
-        xs = xp.reshape(n, hp // 2, 2, wp // 2, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hp // 2, wp // 2, 4 * c)
-        extra = -(4 * c) % 8  # zero channels up to a multiple of 8 (cuDNN's 16-bit tensor-core layout)
-        xs = jnp.pad(xs, ((0, 0), (0, 0), (0, 0), (0, extra)))
-        folded = jnp.pad(folded, ((0, 0), (0, 0), (0, extra), (0, 0)))
-        y = jax.lax.conv_general_dilated(xs, folded.astype(dtype), (1, 1), "VALID",
-                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        return y + shift.astype(dtype)
-
-    return conv
+PARTS = ("new", "baseline", "jax_maxpool", "no_attn_dropout", "xla_attention", "direct_stem", "parts")
 
 
 def _import_jaxact(root: Path):
@@ -199,15 +168,19 @@ def run_train_step(args, part: str) -> dict:
         import flax.linen as nn
 
         resnet.max_pool_3x3_s2 = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-    if part == "s2d_conv1":
-        resnet.STEM_SPACE_TO_DEPTH = True
+    if part == "direct_stem":
+        resnet.STEM_SPACE_TO_DEPTH = False
     if part == "xla_attention":
-        class StoredProbabilityDropout(act.MultiheadAttention):
-            def __post_init__(self):
-                object.__setattr__(self, "hashed_dropout", False)
-                super().__post_init__()
+        import jax.numpy as jnp
 
-        act.MultiheadAttention = StoredProbabilityDropout
+        from jaxact.models import attention
+
+        def stored_mask_attention(q, k, v, key_mask, seed, rate):
+            key = jax.random.wrap_key_data(jnp.concatenate([seed, seed]), impl="rbg")
+            keep = jax.random.bernoulli(key, 1.0 - rate, (q.shape[0], q.shape[2], q.shape[1], k.shape[1]))
+            return attention.reference_attention(q, k, v, key_mask, keep, rate)
+
+        attention.attention = stored_mask_attention
     if part == "no_attn_dropout":
         class NoProbabilityDropout(act.MultiheadAttention):
             def __post_init__(self):
@@ -225,7 +198,7 @@ def run_train_step(args, part: str) -> dict:
     start = time.perf_counter()
     compiled = step.jitted.lower(state, batch).compile()
     compile_s = time.perf_counter() - start
-    if args.dump_dir and part in ("new", "s2d_conv1"):  # the optimised HLO: maps trace kernel names to source ops
+    if args.dump_dir and part in ("new", "direct_stem"):  # the optimised HLO: maps trace kernel names to source ops
         import gzip
 
         Path(args.dump_dir).mkdir(parents=True, exist_ok=True)

@@ -344,7 +344,6 @@ class MultiheadAttention(nn.Module):
     dropout: float = 0.0
     xavier_out: bool = True
     dtype: Any = jnp.float32
-    hashed_dropout: bool = True  # False: nn.Dropout on stored probabilities (plain autodiff; benchmarks compare)
 
     @nn.compact
     def __call__(self, query, key, value, key_mask=None, deterministic: bool = True):
@@ -361,26 +360,20 @@ class MultiheadAttention(nn.Module):
         v = proj("value")(value)
         q = q * jnp.asarray(1.0 / math.sqrt(head_dim), q.dtype)
         out = None
-        if (self.dropout == 0.0 or deterministic) and _use_cudnn_attention(q.dtype, head_dim):
-            # No dropout on the probabilities: cuDNN's fused (flash) attention, softmax statistics in float32.
-            mask = None if key_mask is None else key_mask[:, None, None, :]
-            try:
-                out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
-            except (NotImplementedError, RuntimeError, ValueError):  # this cuDNN / shape lacks it: XLA path below
-                out = None
-        if out is None and self.dropout > 0.0 and not deterministic and self.hashed_dropout:
+        if self.dropout > 0.0 and not deterministic:
             # Training: dropout on the probabilities with a hashed keep mask and a recomputing backward pass
             # (jaxact.models.attention): no stored probabilities or masks, no separate random tensor.
             seed = jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32)
             out = attention.attention(q, k, v, key_mask, seed, self.dropout)
+        elif _use_cudnn_attention(q.dtype, head_dim):
+            # cuDNN's fused (flash) attention, softmax statistics in float32.
+            mask = None if key_mask is None else key_mask[:, None, None, :]
+            try:
+                out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
+            except (NotImplementedError, RuntimeError, ValueError):  # refused for this shape at trace time
+                out = None
         if out is None:
-            scores = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32)
-            if key_mask is not None:
-                scores = jnp.where(key_mask[:, None, None, :], scores, -jnp.inf)
-            probs = jax.nn.softmax(scores, axis=-1).astype(self.dtype)
-            if self.dropout > 0.0 and not deterministic:
-                probs = nn.Dropout(self.dropout)(probs, deterministic=False)
-            out = jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+            out = attention.reference_attention(q, k, v, key_mask)
         # (H, hd, D) kernel holding a torch (D, D) out_proj weight: xavier, or torch's Linear default U(+-1/sqrt(D)).
         out_init = _xavier_uniform(self.dim, self.dim) if self.xavier_out else _uniform(1.0 / math.sqrt(self.dim))
         return nn.DenseGeneral(self.dim, axis=(-2, -1), kernel_init=out_init, bias_init=nn.initializers.zeros,

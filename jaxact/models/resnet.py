@@ -79,7 +79,8 @@ class FrozenBatchNorm(nn.Module):
 
 
 def conv_frozen_bn(x: jax.Array, features: int, kernel: int, stride: int, padding: int, conv_name: str,
-                   bn_name: str, dtype: Any = jnp.float32, param_dtype: Any = jnp.float32) -> jax.Array:
+                   bn_name: str, dtype: Any = jnp.float32, param_dtype: Any = jnp.float32,
+                   space_to_depth: bool = False) -> jax.Array:
     """A bias-free conv then a :class:`FrozenBatchNorm`, with the BN folded into the conv at trace time.
 
     Call it inside a compact ``__call__``: it declares the submodules ``conv_name`` (the kernel, at
@@ -88,11 +89,14 @@ def conv_frozen_bn(x: jax.Array, features: int, kernel: int, stride: int, paddin
     ``conv(x, W) * scale + shift == conv(x, W * scale) + shift`` per output channel: the conv runs on the kernel
     scaled in float32 (then cast to ``dtype``) and the shift becomes its bias, which XLA fuses with the following
     ReLU / residual add, so there is no separate BN pass over the activation. Gradients flow through the fold.
+    ``space_to_depth``: run a stride-2 conv as :func:`stride2_conv_as_space_to_depth` (the same function).
     """
     weights = _ConvKernel(features, kernel, param_dtype, name=conv_name)(x.shape[-1])
     scale, shift = FrozenBatchNorm(dtype=dtype, name=bn_name).affine(features)
     folded = (weights.astype(jnp.float32) * scale).astype(dtype)
-    if STEM_SPACE_TO_DEPTH and (kernel, stride) == (7, 2):
+    if space_to_depth:
+        if stride != 2:
+            raise ValueError(f"conv_frozen_bn({conv_name}): space_to_depth needs stride 2, got {stride}")
         return stride2_conv_as_space_to_depth(x.astype(dtype), folded, padding) + shift.astype(dtype)
     y = jax.lax.conv_general_dilated(
         x.astype(dtype), folded, window_strides=(stride, stride), padding=((padding, padding), (padding, padding)),
@@ -222,7 +226,8 @@ class ResNet18(nn.Module):
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"ResNet18 expects (N, H, W, 3) images, got shape {images.shape}")
         x = images.astype(self.dtype)
-        x = conv_frozen_bn(x, 64, 7, 2, 3, "conv1", "bn1", self.dtype, self.param_dtype)
+        x = conv_frozen_bn(x, 64, 7, 2, 3, "conv1", "bn1", self.dtype, self.param_dtype,
+                           space_to_depth=STEM_SPACE_TO_DEPTH)
         x = nn.relu(x)
         x = max_pool_3x3_s2(x)
         in_features = 64

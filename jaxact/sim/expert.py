@@ -198,16 +198,15 @@ class ScriptedExpert:
         """Joint targets (B, 6) in rad at ``time_s``: smoothstep between consecutive waypoints."""
         times = jnp.asarray(self.waypoint_times_s)
         # The segment as a count and a one-hot selection, not searchsorted + indexing: searchsorted's bisection
-        # is a while loop, and a dynamic slice indexed by it inside a scan fails to compile on XLA:GPU
-        # (openxla/xla#49299). Sums with one nonzero term are exact.
+        # is a loop, and a dynamic slice indexed by it inside a scan fails to compile on XLA:GPU
+        # (openxla/xla#49299). Each sum has one nonzero term, so the selection is exact.
         segment = jnp.clip(jnp.sum(times <= time_s) - 1, 0, len(times) - 2)
-        one_hot = jnp.arange(len(times) - 1) == segment
-        pick = lambda values, axis: jnp.sum(jnp.where(jnp.expand_dims(one_hot, tuple(  # noqa: E731
-            d for d in range(values.ndim) if d != axis)), values, 0.0), axis=axis)
-        t0, t1 = pick(times[:-1], 0), pick(times[1:], 0)
+        weight = (jnp.arange(len(times) - 1) == segment).astype(jnp.float32)  # (W - 1,) one-hot
+        t0, t1 = jnp.sum(weight * times[:-1]), jnp.sum(weight * times[1:])
         u = jnp.clip((time_s - t0) / (t1 - t0), 0.0, 1.0)
         u = u * u * (3.0 - 2.0 * u)
-        q0, q1 = pick(plan_rad[:, :-1], 1), pick(plan_rad[:, 1:], 1)
+        q0 = jnp.sum(weight[None, :, None] * plan_rad[:, :-1], axis=1)
+        q1 = jnp.sum(weight[None, :, None] * plan_rad[:, 1:], axis=1)
         return q0 + u * (q1 - q0)
 
     def step(self, params, state: dict[str, jax.Array], obs: dict[str, jax.Array]):
