@@ -38,6 +38,8 @@ for what in "$@"; do case $what in
   sim-act) run sim_act timeout 240 python3 benchmarks/sim.py --act-only --act-episodes 1000 --act-batch 500 ;;
   profile) run act_profile timeout 400 python3 benchmarks/act_profile.py --parts new direct_stem xla_attention --steps 30 \
              --budget-s 260 --child-timeout-s 125 --dump-dir "$OUT/profile" ;;
+  profile-new) run act_profile timeout 200 python3 benchmarks/act_profile.py --parts new --steps 30 \
+             --budget-s 180 --child-timeout-s 170 --dump-dir "$OUT/profile" ;;
   train-stems) run train_step timeout 260 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16
                run train_step_direct_stem timeout 100 python3 benchmarks/train_step.py --dtypes bfloat16 --stem direct --no-predict ;;
   sim-short) run sim timeout 140 python3 benchmarks/sim.py --worlds 4096 --act-episodes 1000 --act-batch 500 ;;
