@@ -31,6 +31,7 @@ for what in "$@"; do case $what in
   loader) run loader timeout 170 python3 benchmarks/loader.py --gpu-host ;;
   loader-native) run loader timeout 105 python3 benchmarks/loader.py --episodes 12 --frames-per-episode 337 --repeats 1 --batches 500 --skip-resized --no-stats ;;
   sim-main) run sim timeout 270 python3 benchmarks/sim.py --worlds 1 4096 ;;
+  sim-4096) run sim timeout 200 python3 benchmarks/sim.py --worlds 4096 ;;
   sim-retry)  # if sim-main hit XLA:GPU's HloEvaluator offset error, run it again with command buffers off
     if grep -q 'Failed to evaluate instruction' "$OUT/sim.log" 2>/dev/null; then
       XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" run sim_no_command_buffer timeout 240 python3 benchmarks/sim.py --worlds 1 4096
