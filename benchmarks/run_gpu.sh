@@ -32,9 +32,10 @@ for what in "$@"; do case $what in
   loader-native) run loader timeout 105 python3 benchmarks/loader.py --episodes 12 --frames-per-episode 337 --repeats 1 --batches 500 --skip-resized --no-stats ;;
   sim-main) run sim timeout 270 python3 benchmarks/sim.py --worlds 1 4096 ;;
   sim-4096) run sim timeout 200 python3 benchmarks/sim.py --worlds 4096 ;;
-  sim-retry)  # if sim-main hit XLA:GPU's HloEvaluator offset error, run it again with command buffers off
+  sim-retry)  # if sim hit openxla/xla#49299 (dynamic-slice offset behind a nested while), rerun without that pass
     if grep -q 'Failed to evaluate instruction' "$OUT/sim.log" 2>/dev/null; then
-      XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" run sim_no_command_buffer timeout 240 python3 benchmarks/sim.py --worlds 1 4096
+      XLA_FLAGS="${XLA_FLAGS:-} --xla_disable_hlo_passes=dynamic-slice-annotator" \
+        run sim_no_annotator timeout 200 python3 benchmarks/sim.py --worlds 4096
     fi ;;
   sim-act) run sim_act timeout 240 python3 benchmarks/sim.py --act-only --act-episodes 1000 --act-batch 500 ;;
   profile) run act_profile timeout 400 python3 benchmarks/act_profile.py --parts new direct_stem xla_attention --steps 30 \

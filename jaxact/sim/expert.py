@@ -80,6 +80,29 @@ def _ik_residual(arm_q, target_pos, face_normal, jaw_weight, approach_weight):
     return jnp.concatenate([tcp - target_pos, approach_weight * jnp.cross(approach, down), jaw_term[None]])
 
 
+def solve_spd(matrix, rhs):
+    """x with ``matrix @ x = rhs`` for a small symmetric positive-definite ``matrix``. Shapes: (n, n), (n,) -> (n,).
+
+    An unrolled Cholesky factorisation and two substitutions in plain element ops: no pivoting, no loop and no
+    solver custom call, so it stays a few fused kernels inside vmapped rollouts on any backend (XLA:GPU's LU
+    path puts pivot-dependent gathers inside the IK loop).
+    """
+    n = matrix.shape[0]
+    lower = [[None] * n for _ in range(n)]
+    for j in range(n):
+        diagonal = matrix[j, j] - sum(lower[j][k] * lower[j][k] for k in range(j))
+        lower[j][j] = jnp.sqrt(diagonal)
+        for i in range(j + 1, n):
+            lower[i][j] = (matrix[i, j] - sum(lower[i][k] * lower[j][k] for k in range(j))) / lower[j][j]
+    y = [None] * n
+    for i in range(n):  # lower @ y = rhs
+        y[i] = (rhs[i] - sum(lower[i][k] * y[k] for k in range(i))) / lower[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):  # lower.T @ x = y
+        x[i] = (y[i] - sum(lower[k][i] * x[k] for k in range(i + 1, n))) / lower[i][i]
+    return jnp.stack(x)
+
+
 def solve_ik(target_pos, face_normal, seed_q, *, jaw_weight=0.3, approach_weight=0.5, iterations=60,
              damping=1e-4):
     """Damped-least-squares IK for a top-down TCP target. Shapes: (3,), (3,), (5,) -> (5,) rad, clipped."""
@@ -89,7 +112,7 @@ def solve_ik(target_pos, face_normal, seed_q, *, jaw_weight=0.3, approach_weight
     def body(_, q):
         r = _ik_residual(q, target_pos, face_normal, jaw_weight, approach_weight)
         jac = jac_fn(q, target_pos, face_normal, jaw_weight, approach_weight)
-        dq = jnp.linalg.solve(jac.T @ jac + damping * jnp.eye(5), jac.T @ r)
+        dq = solve_spd(jac.T @ jac + damping * jnp.eye(5), jac.T @ r)
         return jnp.clip(q - dq, lower, upper)
 
     return jax.lax.fori_loop(0, iterations, body, seed_q)

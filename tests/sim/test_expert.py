@@ -122,3 +122,18 @@ def test_waypoint_interpolation_is_smoothstep_between_waypoints_without_a_loop()
     np.testing.assert_allclose(policy.targets_at(plan, times[-1] + 5.0), plan[:, -1], rtol=1e-6, atol=1e-7)
     jaxpr = jax.make_jaxpr(policy.targets_at)(plan, jnp.float32(1.0)).jaxpr
     assert not _primitives(jaxpr) & {"while", "scan"}, _primitives(jaxpr)
+
+
+def test_ik_step_solve_is_a_loop_free_cholesky():
+    """solve_spd equals numpy's solve on damped normal equations like the IK's, and lowers to plain element ops:
+    no LU pivot gathers or solver custom calls inside the IK loop of a GPU rollout."""
+    rng = np.random.default_rng(1)
+    jac = rng.normal(size=(64, 7, 5)).astype(np.float32)
+    rhs = rng.normal(size=(64, 5)).astype(np.float32)
+    matrix = np.einsum("bki,bkj->bij", jac, jac) + 1e-4 * np.eye(5, dtype=np.float32)
+    x = jax.jit(jax.vmap(expert.solve_spd))(matrix, rhs)
+    np.testing.assert_allclose(x, np.linalg.solve(matrix.astype(np.float64), rhs.astype(np.float64)[..., None])[..., 0],
+                               rtol=2e-3, atol=1e-4)
+    jaxpr = jax.make_jaxpr(expert.solve_spd)(matrix[0], rhs[0]).jaxpr
+    assert not _primitives(jaxpr) & {"while", "scan", "custom_linear_solve", "lu", "cholesky",
+                                     "triangular_solve", "gather"}, _primitives(jaxpr)
