@@ -21,11 +21,10 @@ import json
 
 import jax
 import numpy as np
-from jax.sharding import Mesh
 
 from jaxact.models import act
-from jaxact.models.train import DATA_AXIS, TrainConfig, act_loss_fn, create_train_state, make_optimizer, make_train_step
-from train_step import ACTION_DIM, CAMERA_KEYS, STATE_DIM, TINY_OVERRIDES, make_batch
+from jaxact.models.train import create_train_state
+from train_step import benchmark_config, benchmark_train_step, make_batch
 
 
 def _sub_jaxprs(params):
@@ -65,14 +64,8 @@ def main(argv=None) -> None:
     parser.add_argument("--tiny", action="store_true")
     args = parser.parse_args(argv)
     image_size = tuple(args.image_size)
-    config = act.ACTConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, image_keys=CAMERA_KEYS,
-                           image_shapes=(image_size, image_size), compute_dtype=args.dtype,
-                           **(TINY_OVERRIDES if args.tiny else {}))
-    norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
-                                     "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
-    optimizer = make_optimizer(TrainConfig.act_study(compute_dtype=args.dtype, batch_size=args.batch))
-    mesh = Mesh(np.asarray(jax.devices()[:1]), (DATA_AXIS,))
-    step = make_train_step(act_loss_fn(config, norm_stats), optimizer, mesh=mesh, compute_dtype=args.dtype)
+    config, norm_stats = benchmark_config(image_size, args.tiny, args.dtype)
+    step, optimizer = benchmark_train_step(config, norm_stats, args.dtype, args.batch, num_devices=1)
     state = jax.eval_shape(lambda: create_train_state(
         dict(zip(("params", "constants"), act.init_act(jax.random.key(0), config))), optimizer, seed=0))
     batch = make_batch(np.random.default_rng(0), config, args.batch, image_size)

@@ -45,7 +45,6 @@ for what in "$@"; do case $what in
              --budget-s 180 --child-timeout-s 170 --dump-dir "$OUT/profile" ;;
   train-stems) run train_step timeout 260 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16
                run train_step_direct_stem timeout 100 python3 benchmarks/train_step.py --dtypes bfloat16 --stem direct --no-predict ;;
-  sim-short) run sim timeout 140 python3 benchmarks/sim.py --worlds 4096 --act-episodes 1000 --act-batch 500 ;;
   tests)  run tests timeout 300 python3 -m pytest -q -x -p no:cacheprovider tests/models tests/sim/test_render.py ;;
 esac; done
 ls -la "$OUT"

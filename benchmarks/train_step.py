@@ -92,24 +92,41 @@ def peak_memory_bytes(device) -> int | None:
     return int(stats.get("peak_bytes_in_use", stats.get("bytes_in_use", 0))) or None
 
 
+def benchmark_config(image_size: tuple[int, int], tiny: bool, dtype: str = "float32"):
+    """The benchmarked ACT (LeRobot defaults, or TINY_OVERRIDES; two cameras of ``image_size``) and its norm stats."""
+    from jaxact.models import act
+
+    config = act.ACTConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, image_keys=CAMERA_KEYS,
+                           image_shapes=(image_size, image_size), compute_dtype=dtype,
+                           **(TINY_OVERRIDES if tiny else {}))
+    norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
+                                     "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
+    return config, norm_stats
+
+
+def benchmark_train_step(config, norm_stats: dict, dtype: str, global_batch: int, num_devices: int):
+    """(step, optimizer) of the study's ACT recipe in ``dtype``, data parallel over the first ``num_devices``."""
+    import jax
+    from jax.sharding import Mesh
+
+    from jaxact.models.train import DATA_AXIS, TrainConfig, act_loss_fn, make_optimizer, make_train_step
+
+    mesh = Mesh(np.asarray(jax.local_devices()[:num_devices]), (DATA_AXIS,))
+    optimizer = make_optimizer(TrainConfig.act_study(compute_dtype=dtype, batch_size=global_batch))
+    return make_train_step(act_loss_fn(config, norm_stats), optimizer, mesh=mesh, compute_dtype=dtype), optimizer
+
+
 def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -> dict:
     import jax
 
     from jaxact.models import act
-    from jax.sharding import Mesh
-
-    from jaxact.models.train import (DATA_AXIS, TrainConfig, act_loss_fn, create_train_state, make_optimizer,
-                                     make_train_step)
+    from jaxact.models.train import create_train_state
 
     devices = jax.local_devices()[:num_devices]
-    mesh = Mesh(np.asarray(devices), (DATA_AXIS,))
     cfg = dataclasses.replace(config, compute_dtype=dtype)
     params, constants = act.init_act(jax.random.key(0), cfg)
-    variables = {"params": params, "constants": constants}
-    train_config = TrainConfig.act_study(compute_dtype=dtype, batch_size=args.batch * num_devices)
-    optimizer = make_optimizer(train_config)
-    step = make_train_step(act_loss_fn(cfg, norm_stats), optimizer, mesh=mesh, compute_dtype=dtype)
-    state = step.place_state(create_train_state(variables, optimizer, seed=0))
+    step, optimizer = benchmark_train_step(cfg, norm_stats, dtype, args.batch * num_devices, num_devices)
+    state = step.place_state(create_train_state({"params": params, "constants": constants}, optimizer, seed=0))
     rng = np.random.default_rng(0)
     batch = step.place_batch(make_batch(rng, cfg, args.batch * num_devices, args.image_size))
 
@@ -370,10 +387,7 @@ def bench_jaxact_child(args, dtype: str, num_devices: int) -> dict:
 
     if args.stem:
         resnet.STEM_SPACE_TO_DEPTH = args.stem == "space_to_depth"
-    config = act.ACTConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, image_keys=CAMERA_KEYS,
-                           image_shapes=(args.image_size, args.image_size), **(TINY_OVERRIDES if args.tiny else {}))
-    norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
-                                     "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
+    config, norm_stats = benchmark_config(args.image_size, args.tiny)
     device = jax.local_devices()[0]
     result = bench_jaxact(args, config, dtype, norm_stats, num_devices)
     result.update(stem="space_to_depth" if resnet.STEM_SPACE_TO_DEPTH else "direct",

@@ -309,23 +309,26 @@ def _layer_norm(name: str, dtype) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=LAYER_NORM_EPS, use_fast_variance=False, dtype=dtype, name=name)
 
 
-def _use_cudnn_attention(dtype, head_dim: int) -> bool:
-    """cuDNN flash attention applies: a GPU backend, 16-bit compute, head_dim a multiple of 8 up to 128.
+def _use_cudnn_attention(q, k, key_mask) -> bool:
+    """cuDNN flash attention applies to these (B, L, H, hd) q / k: a GPU backend, 16-bit compute, hd a multiple
+    of 8 up to 128, and cuDNN compiles and runs this shape (probed once per shape).
 
     float32 (the LeRobot parity mode) and CPU keep the explicit softmax(q k^T) v path.
     """
-    return (jax.default_backend() == "gpu" and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
-            and head_dim % 8 == 0 and head_dim <= 128 and _cudnn_attention_runs(jnp.dtype(dtype).name, head_dim))
+    head_dim = q.shape[-1]
+    return (jax.default_backend() == "gpu" and jnp.dtype(q.dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+            and head_dim % 8 == 0 and head_dim <= 128
+            and _cudnn_attention_runs(jnp.dtype(q.dtype).name, tuple(q.shape), tuple(k.shape), key_mask is not None))
 
 
 @functools.lru_cache(maxsize=None)
-def _cudnn_attention_runs(dtype_name: str, head_dim: int) -> bool:
-    """Compile and run cuDNN attention once on a tiny masked input (some cuDNN / driver / card combinations
-    refuse it only at compile time, which the caller's trace-time fallback cannot catch)."""
+def _cudnn_attention_runs(dtype_name: str, q_shape: tuple, k_shape: tuple, masked: bool) -> bool:
+    """Compile and run cuDNN attention once on ones of these shapes: some cuDNN / driver / card / shape
+    combinations are refused at trace time, others only at compile time; either means the XLA path."""
     try:
-        x = jnp.ones((1, 3, 2, head_dim), dtype_name)
-        mask = jnp.array([True, True, False])[None, None, None, :]
-        out = jax.jit(lambda q: jax.nn.dot_product_attention(q, q, q, mask=mask, implementation="cudnn"))(x)
+        q, k = jnp.ones(q_shape, dtype_name), jnp.ones(k_shape, dtype_name)
+        mask = jnp.ones((k_shape[0], 1, 1, k_shape[1]), bool) if masked else None
+        out = jax.jit(lambda q, k: jax.nn.dot_product_attention(q, k, k, mask=mask, implementation="cudnn"))(q, k)
         return bool(jnp.isfinite(out.astype(jnp.float32)).all())
     except Exception:  # noqa: BLE001 - any refusal means: use the XLA path
         return False
@@ -359,20 +362,16 @@ class MultiheadAttention(nn.Module):
         k = proj("key")(key)
         v = proj("value")(value)
         q = q * jnp.asarray(1.0 / math.sqrt(head_dim), q.dtype)
-        out = None
         if self.dropout > 0.0 and not deterministic:
             # Training: dropout on the probabilities with a hashed keep mask and a recomputing backward pass
             # (jaxact.models.attention): no stored probabilities or masks, no separate random tensor.
             seed = jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32)
             out = attention.attention(q, k, v, key_mask, seed, self.dropout)
-        elif _use_cudnn_attention(q.dtype, head_dim):
+        elif _use_cudnn_attention(q, k, key_mask):
             # cuDNN's fused (flash) attention, softmax statistics in float32.
             mask = None if key_mask is None else key_mask[:, None, None, :]
-            try:
-                out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
-            except (NotImplementedError, RuntimeError, ValueError):  # refused for this shape at trace time
-                out = None
-        if out is None:
+            out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
+        else:
             out = attention.reference_attention(q, k, v, key_mask)
         # (H, hd, D) kernel holding a torch (D, D) out_proj weight: xavier, or torch's Linear default U(+-1/sqrt(D)).
         out_init = _xavier_uniform(self.dim, self.dim) if self.xavier_out else _uniform(1.0 / math.sqrt(self.dim))

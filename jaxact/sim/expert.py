@@ -84,8 +84,8 @@ def solve_spd(matrix, rhs):
     """x with ``matrix @ x = rhs`` for a small symmetric positive-definite ``matrix``. Shapes: (n, n), (n,) -> (n,).
 
     An unrolled Cholesky factorisation and two substitutions in plain element ops: no pivoting, no loop and no
-    solver custom call, so it stays a few fused kernels inside vmapped rollouts on any backend (XLA:GPU's LU
-    path puts pivot-dependent gathers inside the IK loop).
+    solver custom call, so it stays a few fused kernels inside vmapped rollouts on any backend
+    (``jnp.linalg.solve`` would put an LU's pivot gathers and a solver call inside the IK loop).
     """
     n = matrix.shape[0]
     lower = [[None] * n for _ in range(n)]
