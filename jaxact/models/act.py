@@ -322,14 +322,22 @@ def _use_cudnn_attention(q, k, key_mask) -> bool:
 
 
 @functools.lru_cache(maxsize=None)
-def _cudnn_attention_runs(dtype_name: str, q_shape: tuple, k_shape: tuple, masked: bool) -> bool:
-    """Compile and run cuDNN attention once on ones of these shapes: some cuDNN / driver / card / shape
-    combinations are refused at trace time, others only at compile time; either means the XLA path."""
+def _cudnn_attention_runs(dtype_name: str, q_shape: tuple, k_shape: tuple, masked: bool,
+                          implementation: str = "cudnn") -> bool:
+    """Compile and run ``jax.nn.dot_product_attention`` once on ones of these shapes: some cuDNN / driver / card /
+    shape combinations are refused at trace time, others only at compile time; either means the XLA path.
+
+    Called while a model is being traced: ``ensure_compile_time_eval`` runs the probe now instead of staging it
+    into the caller's jaxpr. ``implementation`` is there for the CPU test of this mechanism.
+    """
     try:
-        q, k = jnp.ones(q_shape, dtype_name), jnp.ones(k_shape, dtype_name)
-        mask = jnp.ones((k_shape[0], 1, 1, k_shape[1]), bool) if masked else None
-        out = jax.jit(lambda q, k: jax.nn.dot_product_attention(q, k, k, mask=mask, implementation="cudnn"))(q, k)
-        return bool(jnp.isfinite(out.astype(jnp.float32)).all())
+        with jax.ensure_compile_time_eval():
+            dtype = jnp.dtype(dtype_name)
+            q, k = np.ones(q_shape, dtype), np.ones(k_shape, dtype)
+            mask = np.ones((k_shape[0], 1, 1, k_shape[1]), bool) if masked else None
+            out = jax.jit(lambda q, k: jax.nn.dot_product_attention(
+                q, k, k, mask=mask, implementation=implementation))(q, k)
+            return bool(np.isfinite(np.asarray(out, np.float32)).all())
     except Exception:  # noqa: BLE001 - any refusal means: use the XLA path
         return False
 

@@ -221,3 +221,19 @@ def test_policy_from_config_and_its_save_load(tiny, tmp_path):
     loaded = Policy.load(tmp_path / "policy")
     assert loaded.model_config == config and loaded.spec == policy.spec
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(loaded.params), jax.device_get(policy.params))
+
+
+def test_fused_attention_probe_runs_when_called_inside_a_jit_trace():
+    """MultiheadAttention asks the probe while its caller is being traced; the probe must still compile and run
+    its own inputs then (not stage them into the caller and fail on a tracer), and a refusal means False."""
+    results = {}
+
+    @jax.jit
+    def traced(x):
+        results["xla"] = act._cudnn_attention_runs.__wrapped__("float32", (2, 5, 2, 8), (2, 7, 2, 8), True, "xla")
+        results["refused"] = act._cudnn_attention_runs.__wrapped__("float32", (2, 5, 2, 8), (2, 7, 2, 8), True,
+                                                                  "no-such-implementation")
+        return x + 1
+
+    traced(jnp.zeros(3))
+    assert results == {"xla": True, "refused": False}
