@@ -94,6 +94,12 @@ COLLISION_ONLY_GROUP = 3
 # Contact bitmasks.
 _BIT_TABLE, _BIT_CUBE, _BIT_BOWL = 1, 2, 4
 
+# MJX broad phase (the scene's ``max_geom_pairs`` custom numeric): of the 19 box-box candidate pairs (cube vs 6
+# gripper pads and 13 bowl boxes) MJX runs the box-box narrow phase only on the 8 whose bounding spheres are
+# closest. That is exact while at most 8 of them overlap; replays of the expert reach 6 (checked by
+# tests/sim/test_env.py). C MuJoCo ignores the numeric and keeps its own broad phase.
+MAX_GEOM_PAIRS = 8
+
 _DEG_PER_RAD = 180.0 / math.pi
 _GRIPPER_SPAN_RAD = GRIPPER_OPEN_RAD - GRIPPER_CLOSED_RAD
 # units = rad * UNIT_SCALE + UNIT_OFFSET, per joint (numpy, so it works for numpy and jax arrays alike)
@@ -208,6 +214,7 @@ def scene_xml() -> str:
   <option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="pyramidal" iterations="10" ls_iterations="20">
     <flag eulerdamp="disable"/>
   </option>
+  <custom><numeric name="max_geom_pairs" data="{MAX_GEOM_PAIRS}"/></custom>
   <visual><headlight ambient="0.25 0.25 0.25" diffuse="0.2 0.2 0.2" specular="0 0 0"/></visual>
   <default>
     <default class="servo">

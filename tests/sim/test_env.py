@@ -93,6 +93,59 @@ def test_only_pads_touch_the_cube_and_the_cube_touches_table_and_bowl():
     assert len(pairs) == 33  # 13 pad primitives + 12 walls + floor + table for the cube, 6 tips on the table
 
 
+def _overlapping_box_pairs_during_expert_replay(condition, num_episodes, seed):
+    """Most box-box candidate pairs with overlapping bounding spheres at once (MJX's ``max_geom_pairs`` broad
+    phase ranks pairs by that distance), over C MuJoCo replays of the expert's open-loop actions."""
+    from jaxact.sim import ScriptedExpert
+
+    env, expert = PickPlaceEnv(EnvConfig(render=False, condition=condition)), ScriptedExpert()
+
+    @jax.jit
+    def actions_and_scenes(keys):
+        state = jax.vmap(env.reset)(keys)
+
+        def body(policy_state, _):
+            action, policy_state = expert.step(None, policy_state, state.obs)  # uses only the first obs
+            return policy_state, action
+
+        _, actions = jax.lax.scan(body, expert.initial_state(num_episodes), None, length=env.config.episode_steps)
+        return actions, state.data.qpos, state.model_fields["body_pos"]
+
+    actions, qpos0, body_pos = map(np.asarray, actions_and_scenes(jax.random.split(jax.random.PRNGKey(seed),
+                                                                                   num_episodes)))
+    m = so101.load_model()
+    d = mujoco.MjData(m)
+    cube = m.geom("cube").id
+    boxes = [g for g in range(m.ngeom) if g != cube and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+             and (m.geom_contype[g] & m.geom_conaffinity[cube] or m.geom_conaffinity[g] & m.geom_contype[cube])]
+    worst, placed = 0, 0
+    for w in range(num_episodes):
+        m.body_pos[:] = body_pos[w]
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = qpos0[w]
+        for action in actions[:, w]:
+            d.ctrl[:] = so101.lerobot_to_radians(action.astype(np.float64))
+            for _ in range(env.config.substeps):
+                mujoco.mj_step(m, d)
+                gap = (np.linalg.norm(d.geom_xpos[boxes] - d.geom_xpos[cube], axis=1)
+                       - m.geom_rbound[boxes] - m.geom_rbound[cube])
+                worst = max(worst, int((gap <= 0).sum()))
+        placed += np.linalg.norm(d.geom_xpos[cube, :2] - body_pos[w, m.body("bowl").id, :2]) < so101.BOWL_INNER_RADIUS_M
+    return len(boxes), worst, placed
+
+
+def test_mjx_broad_phase_keeps_every_box_pair_that_can_touch_during_a_pick_and_place():
+    # MJX reserves contacts for only MAX_GEOM_PAIRS of the cube's box-box pairs, which is exact while no more
+    # of them overlap at once; C MuJoCo replays of the expert (grasp, carry, drop into the bowl) stay below it.
+    num_boxes, worst, placed = _overlapping_box_pairs_during_expert_replay("position_shift", 3, seed=7)
+    assert num_boxes == 19  # 6 gripper pads + 12 bowl walls + the bowl floor
+    assert placed >= 2  # the replays do reach the contact-rich phases
+    assert 4 <= worst <= so101.MAX_GEOM_PAIRS - 2
+    data = mjx.make_data(mjx.put_model(so101.load_model(), impl="jax"))
+    # 8 box-box pairs x 4 + cube-table 4 + 6 tips x 2 + the pad capsule 2 contact slots (94 without the limit)
+    assert data._impl.contact.dist.shape == (50,)
+
+
 # --------------------------------------------------------------------------------------------- conditions
 def _polar(xy):
     rel = np.asarray(xy) - np.asarray(so101.PAN_AXIS_XY_M)
