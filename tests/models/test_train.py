@@ -20,6 +20,7 @@ from jaxact.models.train import (
     backbone_labels,
     create_train_state,
     fit,
+    global_norm,
     make_mesh,
     make_optimizer,
     make_train_step,
@@ -154,6 +155,20 @@ def test_adamw_matches_torch_formula_with_clipping_and_backbone_lr():
                                rtol=1e-6)
     np.testing.assert_allclose(new["head"]["w"], torch_adamw(np.array([3.0]), np.array([-16.0]), 0.1), rtol=1e-6)
     assert backbone_labels(params) == {"backbone_top": {"w": "backbone"}, "head": {"w": "default"}}
+
+
+def test_global_norm_equals_optax_in_a_few_reductions_for_many_leaves():
+    # 70 leaves of mixed shapes and dtypes: the norm (float32 sums, as optax's on float32 leaves), from 3 reductions (groups of 32) instead of 70.
+    keys = jax.random.split(jax.random.PRNGKey(0), 70)
+    tree = {f"layer_{i}": jax.random.normal(k, (i % 5 + 1, 3)).astype(jnp.bfloat16 if i % 2 else jnp.float32)
+            for i, k in enumerate(keys)}
+    flat = np.concatenate([np.asarray(leaf, np.float64).ravel() for leaf in jax.tree_util.tree_leaves(tree)])
+    np.testing.assert_allclose(global_norm(tree), np.linalg.norm(flat), rtol=1e-6)
+    f32_tree = jax.tree_util.tree_map(lambda leaf: leaf.astype(jnp.float32), tree)
+    np.testing.assert_allclose(global_norm(tree), optax.global_norm(f32_tree), rtol=1e-6)
+    reductions = [e for e in jax.make_jaxpr(global_norm)(tree).eqns if e.primitive.name == "reduce_sum"]
+    assert len(reductions) == 3
+    assert float(global_norm({})) == 0.0
 
 
 def test_adam_preset_adds_l2_decay_to_the_gradient_like_torch_adam():
