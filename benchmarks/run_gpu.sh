@@ -33,6 +33,7 @@ for what in "$@"; do case $what in
   loader-native) run loader timeout 105 python3 benchmarks/loader.py --episodes 12 --frames-per-episode 337 --repeats 1 --batches 500 --skip-resized --no-stats ;;
   sim-main) run sim timeout 270 python3 benchmarks/sim.py --worlds 1 4096 ;;
   sim-4096) run sim timeout 200 python3 benchmarks/sim.py --worlds 4096 ;;
+  sim-render) run sim timeout 150 python3 benchmarks/sim.py --worlds 4096 --render-only ;;  # ~110 s: the headline only
   sim-retry)  # if sim hit openxla/xla#49299 (dynamic-slice offset behind a nested while), rerun without that pass
     if grep -q 'Failed to evaluate instruction' "$OUT/sim.log" 2>/dev/null; then
       XLA_FLAGS="${XLA_FLAGS:-} --xla_disable_hlo_passes=dynamic-slice-annotator" \

@@ -163,6 +163,8 @@ def main(argv=None):
     parser.add_argument("--width", type=int, default=128)
     parser.add_argument("--no-shadows", action="store_true")
     parser.add_argument("--physics-only", action="store_true")
+    parser.add_argument("--render-only", action="store_true",
+                        help="MJX with both cameras only (the headline figure); the CPU baseline still runs both")
     parser.add_argument("--cpu-steps", type=int, default=200, help="env steps of the CPU baseline")
     parser.add_argument("--act-episodes", type=int, default=0)
     parser.add_argument("--act-batch", type=int, default=500)
@@ -171,6 +173,8 @@ def main(argv=None):
     parser.add_argument("--devices", type=int, default=1,
                         help="split the worlds over the first N local devices (worlds must be multiples of N)")
     args = parser.parse_args(argv)
+    if args.physics_only and args.render_only:
+        parser.error("--physics-only and --render-only exclude each other")
     if not 1 <= args.devices <= jax.local_device_count():
         parser.error(f"--devices {args.devices}: this process sees {jax.local_device_count()} local device(s)")
 
@@ -181,7 +185,8 @@ def main(argv=None):
         return
     best = {False: 0.0, True: 0.0}
     replay = None
-    for render in ([False] if args.physics_only else [True, False]):  # rendered first: the headline figure
+    mjx_modes = [False] if args.physics_only else [True] if args.render_only else [True, False]
+    for render in mjx_modes:  # rendered first: the headline figure
         for worlds in args.worlds:
             try:
                 record, world0 = mjx_throughput(worlds, render, args.steps, args.height, args.width,
@@ -199,9 +204,10 @@ def main(argv=None):
     for render in ([False] if args.physics_only else [False, True]):
         cpu[render] = cpu_throughput(replay, render, args.height, args.width, args.cpu_steps)
         _line(cpu[render])
-    summary = {"benchmark": "sim_summary", "best_mjx_physics": best[False],
-               "cpu_physics": cpu[False]["env_steps_per_s"],
-               "speedup_physics": best[False] / cpu[False]["env_steps_per_s"]}
+    summary = {"benchmark": "sim_summary", "cpu_physics": cpu[False]["env_steps_per_s"]}
+    if False in mjx_modes:
+        summary["best_mjx_physics"] = best[False]
+        summary["speedup_physics"] = best[False] / cpu[False]["env_steps_per_s"]
     if not args.physics_only:
         summary["best_mjx_render"] = best[True]
         if "env_steps_per_s" in cpu[True]:
