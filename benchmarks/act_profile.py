@@ -118,8 +118,13 @@ def _classify(name: str) -> str:
     return "other"
 
 
-def _trace_summary(run_steps, steps: int, trace_dir: str, dump_dir: str | None = None) -> dict:
-    """Device time per step by kernel class and the 25 costliest kernels, from a jax.profiler trace."""
+def _trace_summary(run_steps, steps: int, trace_dir: str, dump_dir: str | None = None,
+                   table_name: str = "act_step_kernels.json", return_table: bool = False) -> dict:
+    """Device time per step by kernel class and the 25 costliest kernels, from a jax.profiler trace.
+
+    ``dump_dir``: also write every kernel as ``[name, ms per step, calls per step]`` to ``table_name`` there;
+    ``return_table``: also return that table under ``"kernel_table"``.
+    """
     import glob
 
     import jax
@@ -148,17 +153,20 @@ def _trace_summary(run_steps, steps: int, trace_dir: str, dump_dir: str | None =
     for name, (ns, _) in kernels.items():
         by_class[_classify(name)] = by_class.get(_classify(name), 0.0) + ns
     per_step = lambda ns: round(ns / steps / 1e6, 4)  # noqa: E731
+    table = [[name, per_step(ns), count / steps] for name, (ns, count) in
+             sorted(kernels.items(), key=lambda kv: -kv[1][0])]
     if dump_dir:  # every kernel, for offline attribution against the dumped HLO
         Path(dump_dir).mkdir(parents=True, exist_ok=True)
-        table = [[name, per_step(ns), count / steps] for name, (ns, count) in
-                 sorted(kernels.items(), key=lambda kv: -kv[1][0])]
-        (Path(dump_dir) / "act_step_kernels.json").write_text(json.dumps(table))
+        (Path(dump_dir) / table_name).write_text(json.dumps(table))
     top = sorted(kernels.items(), key=lambda kv: -kv[1][0])[:25]
     top_ops = sorted(ops.items(), key=lambda kv: -kv[1])[:25]
-    return {"device_ms_per_step_total": per_step(sum(v[0] for v in kernels.values())),
+    summary = {"device_ms_per_step_total": per_step(sum(v[0] for v in kernels.values())),
             "device_ms_per_step_by_class": {k: per_step(v) for k, v in sorted(by_class.items(), key=lambda kv: -kv[1])},
             "top_kernels_ms_per_step": [[name[:120], per_step(ns), count // steps] for name, (ns, count) in top],
             "top_hlo_ops_ms_per_step": [[name[:120], per_step(ns)] for name, ns in top_ops]}
+    if return_table:
+        summary["kernel_table"] = table
+    return summary
 
 
 def run_train_step(args, part: str) -> dict:
