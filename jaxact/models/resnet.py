@@ -161,7 +161,8 @@ def max_pool_3x3_s2(x: jax.Array) -> jax.Array:
     """torch's ``MaxPool2d(3, stride=2, padding=1)`` on NHWC: (N, H, W, C) -> (N, ceil(H/2), ceil(W/2), C).
 
     Forward as ``nn.max_pool``. The backward gives each window's gradient to its first maximum in scan order (as
-    torch does) through strided pads that XLA fuses into elementwise kernels, instead of XLA's select-and-scatter.
+    torch does), gathered per input pixel by the parity of its row and column (1, 2 or 4 windows), in elementwise
+    ops XLA fuses into one kernel, instead of XLA's select-and-scatter.
     """
     return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1),
                                  ((0, 0), (1, 1), (1, 1), (0, 0)))
@@ -174,19 +175,34 @@ def _max_pool_fwd(x):
 
 def _max_pool_bwd(residuals, g):
     x, y = residuals
-    padded_shape, views = _max_pool_views(x)
-    first = jnp.full(y.shape, 8, jnp.int8)  # index of the first view equal to the max
+    _, views = _max_pool_views(x)
+    first = jnp.full(y.shape, 8, jnp.int8)  # index 3 * di + dj of the first view equal to the max
     for index in range(7, -1, -1):
         first = jnp.where(views[index] == y, jnp.int8(index), first)
-    _, hp, wp, _ = padded_shape
-    _, ho, wo, _ = y.shape
-    grad = jnp.zeros(padded_shape, g.dtype)
-    for index in range(9):
-        di, dj = divmod(index, 3)
-        picked = jnp.where(first == index, g, jnp.zeros((), g.dtype))
-        grad = grad + jax.lax.pad(picked, jnp.zeros((), g.dtype), (
-            (0, 0, 0), (di, hp - di - 2 * (ho - 1) - 1, 1), (dj, wp - dj - 2 * (wo - 1) - 1, 1), (0, 0, 0)))
-    return (grad[:, 1:-1, 1:-1, :],)
+    zero = jnp.zeros((), g.dtype)
+
+    def part(di, dj, shift_rows=False, shift_cols=False):
+        """Gradient each window sends to its (di, dj) element, at (N, Ho, Wo, C); shifted by one window."""
+        picked = jnp.where(first == 3 * di + dj, g, zero)
+        if shift_rows:
+            picked = jnp.pad(picked[:, 1:], ((0, 0), (0, 1), (0, 0), (0, 0)))
+        if shift_cols:
+            picked = jnp.pad(picked[:, :, 1:], ((0, 0), (0, 0), (0, 1), (0, 0)))
+        return picked
+
+    # Input (2p + s, 2q + t) is element (di, dj) of window (p, q) with di = 1 + s, and for odd rows also element
+    # di = 0 of window p + 1 (columns alike): each input gets 1, 2 or 4 terms, by the parity of its row and column.
+    # Terms are added in window-element order (3 * di + dj), so low-precision sums round the same on any backend.
+    even_even = part(1, 1)
+    even_odd = part(1, 0, shift_cols=True) + part(1, 2)
+    odd_even = part(0, 1, shift_rows=True) + part(2, 1)
+    odd_odd = (part(0, 0, shift_rows=True, shift_cols=True) + part(0, 2, shift_rows=True)
+               + part(2, 0, shift_cols=True) + part(2, 2))
+    n, ho, wo, c = y.shape
+    even_rows = jnp.stack([even_even, even_odd], axis=3).reshape(n, ho, 2 * wo, c)
+    odd_rows = jnp.stack([odd_even, odd_odd], axis=3).reshape(n, ho, 2 * wo, c)
+    grad = jnp.stack([even_rows, odd_rows], axis=2).reshape(n, 2 * ho, 2 * wo, c)
+    return (grad[:, :x.shape[1], :x.shape[2], :],)
 
 
 max_pool_3x3_s2.defvjp(_max_pool_fwd, _max_pool_bwd)
