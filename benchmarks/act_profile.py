@@ -14,6 +14,13 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   speed-ups, e.g. ``git archive <commit> jaxact | tar -x -C .baseline``); skipped when that folder is absent.
 * ``jax_maxpool``: ``new`` with ``flax.linen.max_pool`` (XLA's select-and-scatter backward) instead of
   ``resnet.max_pool_3x3_s2``: what the custom max-pool backward buys.
+* ``pad_maxpool``: ``new`` with the previous custom max-pool backward (a sum of 9 strided pads, bitwise the same
+  gradient) instead of the parity gather: what the parity gather buys.
+* ``optax_norm``: ``new`` with ``optax.global_norm`` (one reduction per leaf) for the clip and the norm metrics
+  instead of ``train.global_norm`` (groups of 32 concatenated leaves): what the grouped norm buys.
+* ``flat_adam``: ``new`` with each Adam of the optimizer wrapped in ``optax.flatten`` (moments as one flat
+  vector per learning-rate group, so the update is a few large kernels instead of one per leaf): what that would
+  buy; it changes the checkpointed optimizer-state layout, so it is not the default.
 * ``no_attn_dropout``: ``new`` without dropout on the attention probabilities (so cuDNN flash attention runs in
   training too): what that would buy; it changes LeRobot's training recipe, so it is not the default.
 * ``xla_attention``: ``new`` with the attention-probability dropout as a stored RngBitGenerator mask on
@@ -48,7 +55,8 @@ REPO = Path(__file__).resolve().parents[1]
 CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
-PARTS = ("new", "baseline", "jax_maxpool", "no_attn_dropout", "xla_attention", "direct_stem", "parts")
+PARTS = ("new", "baseline", "jax_maxpool", "pad_maxpool", "optax_norm", "flat_adam", "no_attn_dropout",
+         "xla_attention", "direct_stem", "parts")
 
 
 def _import_jaxact(root: Path):
@@ -169,6 +177,30 @@ def _trace_summary(run_steps, steps: int, trace_dir: str, dump_dir: str | None =
     return summary
 
 
+def _pad_sum_max_pool_bwd(resnet):
+    """The max-pool backward before the parity gather: each of the 9 window elements' gradients through a pad."""
+    import jax
+    import jax.numpy as jnp
+
+    def backward(residuals, g):
+        x, y = residuals
+        padded_shape, views = resnet._max_pool_views(x)
+        first = jnp.full(y.shape, 8, jnp.int8)
+        for index in range(7, -1, -1):
+            first = jnp.where(views[index] == y, jnp.int8(index), first)
+        _, hp, wp, _ = padded_shape
+        _, ho, wo, _ = y.shape
+        grad = jnp.zeros(padded_shape, g.dtype)
+        for index in range(9):
+            di, dj = divmod(index, 3)
+            picked = jnp.where(first == index, g, jnp.zeros((), g.dtype))
+            grad = grad + jax.lax.pad(picked, jnp.zeros((), g.dtype), (
+                (0, 0, 0), (di, hp - di - 2 * (ho - 1) - 1, 1), (dj, wp - dj - 2 * (wo - 1) - 1, 1), (0, 0, 0)))
+        return (grad[:, 1:-1, 1:-1, :],)
+
+    return backward
+
+
 def run_train_step(args, part: str) -> dict:
     root = Path(args.baseline_root) if part == "baseline" else REPO
     jax, act, resnet, train, config, norm_stats, host_batch = _setup(args, root)
@@ -178,6 +210,17 @@ def run_train_step(args, part: str) -> dict:
         resnet.max_pool_3x3_s2 = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
     if part == "direct_stem":
         resnet.STEM_SPACE_TO_DEPTH = False
+    if part == "pad_maxpool":
+        resnet.max_pool_3x3_s2.defvjp(resnet._max_pool_fwd, _pad_sum_max_pool_bwd(resnet))
+    if part == "optax_norm":
+        import optax
+
+        train.global_norm = optax.global_norm
+    if part == "flat_adam":
+        import optax
+
+        adam_like = train._adam_like
+        train._adam_like = lambda config, lr: optax.flatten(adam_like(config, lr))
     if part == "xla_attention":
         import jax.numpy as jnp
 
