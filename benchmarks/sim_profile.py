@@ -8,7 +8,8 @@ The env runs ``--warm-steps`` control steps of the scripted expert (to reach the
 more. MJX's stages get named scopes for the trace (kinematics, collision, make_constraint, solve, ...; the
 wrappers only name, they change no computation), and so do the renderer and the expert. Each generated kernel
 is mapped to its HLO fusion's ``op_name`` and charged to the innermost stage named there. Prints one JSON line:
-env-steps/s of the chunk and device ms per env step by stage.
+env-steps/s of the chunk, device ms per env step by stage, and the device-busy fraction (kernel time over wall
+time; well below 1 means the GPU waits on launches or while-loop predicates rather than computes).
 """
 
 from __future__ import annotations
@@ -144,7 +145,12 @@ def main(argv=None) -> int:
         key = name.replace(".", "_").replace("-", "_")
         stage = stage_of(names[key]) if key in names else "library/unmatched"
         by_stage[stage] = by_stage.get(stage, 0.0) + ms * per_env_step
-    record.update(device_ms_per_env_step=round(summary["device_ms_per_step_total"] * per_env_step, 4),
+    wall_ms_per_env_step = 1e3 * wall_s / args.chunk  # the timed calls, all worlds together
+    record.update(wall_ms_per_env_step=round(wall_ms_per_env_step, 4),
+                  # kernel time / wall time: well below 1 means the GPU waits (launches, while-loop predicates)
+                  device_busy_fraction=round(summary["device_ms_per_step_total"] * per_env_step
+                                             / wall_ms_per_env_step, 4),
+                  device_ms_per_env_step=round(summary["device_ms_per_step_total"] * per_env_step, 4),
                   device_ms_per_env_step_by_stage=dict(sorted(((k, round(v, 4)) for k, v in by_stage.items()),
                                                               key=lambda kv: -kv[1])),
                   device_ms_per_env_step_by_class={k: round(v * per_env_step, 4) for k, v in
