@@ -87,7 +87,8 @@ def mjx_throughput(worlds: int, render: bool, steps: int, height: int, width: in
               "env_steps_per_s": env_steps_per_s, "physics_steps_per_s": env_steps_per_s * config.substeps,
               "wall_s": wall_s, "compile_and_first_run_s": compile_s, "finite": bool(np.isfinite(checksum)),
               "device": str(jax.devices()[0]), "devices": devices,
-              "env_steps_per_s_per_device": env_steps_per_s / devices}
+              "env_steps_per_s_per_device": env_steps_per_s / devices,
+              "solver_iterations": [int(env.mj_model.opt.iterations), int(env.mj_model.opt.ls_iterations)]}
     return record, (np.asarray(actions[:, 0]), np.asarray(start_qpos))
 
 
@@ -126,7 +127,8 @@ def cpu_throughput(replay, render: bool, height: int, width: int, min_steps: int
         renderer.close()
     return {"benchmark": "sim", "backend": "mujoco_cpu", "render": render, "steps": steps,
             "image_hw": [height, width] if render else None, "env_steps_per_s": steps / wall_s,
-            "physics_steps_per_s": steps * substeps / wall_s, "wall_s": wall_s}
+            "physics_steps_per_s": steps * substeps / wall_s, "wall_s": wall_s,
+            "solver_iterations": [int(model.opt.iterations), int(model.opt.ls_iterations)]}
 
 
 def act_eval(episodes: int, batch_size: int, height: int, width: int, tiny: bool = False, devices: int = 1):
@@ -170,6 +172,8 @@ def main(argv=None):
     parser.add_argument("--act-batch", type=int, default=500)
     parser.add_argument("--act-tiny", action="store_true", help="a small ACT (CPU smoke runs)")
     parser.add_argument("--act-only", action="store_true", help="only the ACT evaluation (needs --act-episodes)")
+    parser.add_argument("--solver-ls-iterations", type=int, default=None,
+                        help="override so101.SOLVER_LS_ITERATIONS for MJX and the CPU baseline alike (A/B runs)")
     parser.add_argument("--devices", type=int, default=1,
                         help="split the worlds over the first N local devices (worlds must be multiples of N)")
     args = parser.parse_args(argv)
@@ -178,6 +182,8 @@ def main(argv=None):
     if not 1 <= args.devices <= jax.local_device_count():
         parser.error(f"--devices {args.devices}: this process sees {jax.local_device_count()} local device(s)")
 
+    if args.solver_ls_iterations is not None:
+        so101.SOLVER_LS_ITERATIONS = args.solver_ls_iterations
     if args.act_only:
         if not args.act_episodes:
             parser.error("--act-only needs --act-episodes N")

@@ -100,6 +100,13 @@ _BIT_TABLE, _BIT_CUBE, _BIT_BOWL = 1, 2, 4
 # tests/sim/test_env.py). C MuJoCo ignores the numeric and keeps its own broad phase.
 MAX_GEOM_PAIRS = 8
 
+# Constraint solver (Newton, pyramidal cone). MJX runs every line-search iteration under vmap (a fixed-length scan),
+# so its length is paid on every solver iteration of every world. 8 line-search iterations follow the expert's
+# 10/20 trajectories to < 4 mm (32 episodes, in distribution and position shift, all placed); fewer *solver*
+# iterations (4) made the cube fly off in an earlier pad layout, so those stay at 10.
+SOLVER_ITERATIONS = 10
+SOLVER_LS_ITERATIONS = 8
+
 _DEG_PER_RAD = 180.0 / math.pi
 _GRIPPER_SPAN_RAD = GRIPPER_OPEN_RAD - GRIPPER_CLOSED_RAD
 # units = rad * UNIT_SCALE + UNIT_OFFSET, per joint (numpy, so it works for numpy and jax arrays alike)
@@ -211,7 +218,8 @@ def scene_xml() -> str:
     cube_z = TABLE_Z_M + CUBE_HALF_SIZE_M
     return f"""<mujoco model="so101_pick_place">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="pyramidal" iterations="10" ls_iterations="20">
+  <option timestep="{TIMESTEP_S}" integrator="implicitfast" cone="pyramidal" iterations="{SOLVER_ITERATIONS}"
+          ls_iterations="{SOLVER_LS_ITERATIONS}">
     <flag eulerdamp="disable"/>
   </option>
   <custom><numeric name="max_geom_pairs" data="{MAX_GEOM_PAIRS}"/></custom>
