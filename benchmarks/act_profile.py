@@ -184,13 +184,10 @@ def _pad_sum_max_pool_bwd(resnet):
 
     def backward(residuals, g):
         x, y = residuals
-        padded_shape, views = resnet._max_pool_views(x)
-        first = jnp.full(y.shape, 8, jnp.int8)
-        for index in range(7, -1, -1):
-            first = jnp.where(views[index] == y, jnp.int8(index), first)
-        _, hp, wp, _ = padded_shape
+        first = resnet._first_max_index(x, y)
+        hp, wp = x.shape[1] + 2, x.shape[2] + 2  # the padded input
         _, ho, wo, _ = y.shape
-        grad = jnp.zeros(padded_shape, g.dtype)
+        grad = jnp.zeros((x.shape[0], hp, wp, x.shape[3]), g.dtype)
         for index in range(9):
             di, dj = divmod(index, 3)
             picked = jnp.where(first == index, g, jnp.zeros((), g.dtype))

@@ -173,12 +173,18 @@ def _max_pool_fwd(x):
     return y, (x, y)
 
 
-def _max_pool_bwd(residuals, g):
-    x, y = residuals
+def _first_max_index(x: jax.Array, y: jax.Array) -> jax.Array:
+    """(N, Ho, Wo, C) int8: index 3 * di + dj of each window's first element equal to its max ``y``."""
     _, views = _max_pool_views(x)
-    first = jnp.full(y.shape, 8, jnp.int8)  # index 3 * di + dj of the first view equal to the max
+    first = jnp.full(y.shape, 8, jnp.int8)
     for index in range(7, -1, -1):
         first = jnp.where(views[index] == y, jnp.int8(index), first)
+    return first
+
+
+def _max_pool_bwd(residuals, g):
+    x, y = residuals
+    first = _first_max_index(x, y)
     zero = jnp.zeros((), g.dtype)
 
     def part(di, dj, shift_rows=False, shift_cols=False):

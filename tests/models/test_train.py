@@ -158,7 +158,8 @@ def test_adamw_matches_torch_formula_with_clipping_and_backbone_lr():
 
 
 def test_global_norm_equals_optax_in_a_few_reductions_for_many_leaves():
-    # 70 leaves of mixed shapes and dtypes: the norm (float32 sums, as optax's on float32 leaves), from 3 reductions (groups of 32) instead of 70.
+    # 70 leaves of mixed shapes and dtypes: the norm (float32 sums, as optax's on float32 leaves), from 3
+    # reductions (groups of 32) instead of 70.
     keys = jax.random.split(jax.random.PRNGKey(0), 70)
     tree = {f"layer_{i}": jax.random.normal(k, (i % 5 + 1, 3)).astype(jnp.bfloat16 if i % 2 else jnp.float32)
             for i, k in enumerate(keys)}
