@@ -10,6 +10,8 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
 * ``new``: the library as it is (``make_train_step`` + LeRobot's optimizer preset, bf16 compute, fp32 master
   weights), plus a device trace of a few steps summarised as time per step by kernel class and the top kernels
   (``jax.profiler`` + ``ProfileData``; no TensorBoard needed).
+* ``unfused_attention``: ``new`` with the training attention unfused (``act.FUSED_ATTENTION = False``:
+  :func:`jaxact.models.attention.attention`, XLA kernels) instead of the fused Pallas kernels: what those buy.
 * ``baseline``: the same step from the code under ``--baseline-root`` (a copy of ``jaxact/`` before the
   speed-ups, e.g. ``git archive <commit> jaxact | tar -x -C .baseline``); skipped when that folder is absent.
 * ``jax_maxpool``: ``new`` with ``flax.linen.max_pool`` (XLA's select-and-scatter backward) instead of
@@ -55,7 +57,7 @@ REPO = Path(__file__).resolve().parents[1]
 CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
-PARTS = ("new", "baseline", "jax_maxpool", "pad_maxpool", "optax_norm", "flat_adam", "no_attn_dropout",
+PARTS = ("new", "unfused_attention", "baseline", "jax_maxpool", "pad_maxpool", "optax_norm", "flat_adam", "no_attn_dropout",
          "xla_attention", "direct_stem", "parts")
 
 
@@ -207,6 +209,8 @@ def run_train_step(args, part: str) -> dict:
         resnet.max_pool_3x3_s2 = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
     if part == "direct_stem":
         resnet.STEM_SPACE_TO_DEPTH = False
+    if part == "unfused_attention":
+        act.FUSED_ATTENTION = False
     if part == "pad_maxpool":
         resnet.max_pool_3x3_s2.defvjp(resnet._max_pool_fwd, _pad_sum_max_pool_bwd(resnet))
     if part == "optax_norm":
@@ -258,7 +262,7 @@ def run_train_step(args, part: str) -> dict:
         return new_state, metrics
 
     ms, (state, metrics) = _time(one, (state, None), args, batch)
-    result = {"part": part, "train_step_ms": ms, "train_steps_per_s": 1e3 / ms, "compile_s": compile_s,
+    result = {"part": part, "fused_attention_probes": dict(act.FUSED_ATTENTION_PROBES), "train_step_ms": ms, "train_steps_per_s": 1e3 / ms, "compile_s": compile_s,
               "loss": float(metrics["loss"]), "peak_memory_bytes": _peak_memory(jax)}
     if part == "new" and not args.no_trace:
         holder = {"state": state}

@@ -285,6 +285,8 @@ def main(argv=None) -> int:
                         help="run the jaxact dtypes in this process (their peak memory then accumulates)")
     parser.add_argument("--stem", choices=("space_to_depth", "direct"),
                         help="how ResNet-18's 7x7/2 stem conv runs (default: the library's, resnet.STEM_SPACE_TO_DEPTH)")
+    parser.add_argument("--unfused-attention", action="store_true",
+                        help="train with the unfused attention (act.FUSED_ATTENTION = False): the A/B of the fused one")
     parser.add_argument("--child-dtype", help=argparse.SUPPRESS)  # one jaxact dtype in a fresh process
     parser.add_argument("--child-devices", type=int, help=argparse.SUPPRESS)  # ... on this many devices
     raw_argv = list(sys.argv[1:] if argv is None else argv)
@@ -387,10 +389,13 @@ def bench_jaxact_child(args, dtype: str, num_devices: int) -> dict:
 
     if args.stem:
         resnet.STEM_SPACE_TO_DEPTH = args.stem == "space_to_depth"
+    if args.unfused_attention:
+        act.FUSED_ATTENTION = False
     config, norm_stats = benchmark_config(args.image_size, args.tiny)
     device = jax.local_devices()[0]
     result = bench_jaxact(args, config, dtype, norm_stats, num_devices)
-    result.update(stem="space_to_depth" if resnet.STEM_SPACE_TO_DEPTH else "direct",
+    result.update(fused_attention_probes=dict(act.FUSED_ATTENTION_PROBES),
+                  stem="space_to_depth" if resnet.STEM_SPACE_TO_DEPTH else "direct",
                   local_devices=jax.local_device_count(), device=device.device_kind, platform=device.platform, jax=jax.__version__, config={
         "dim_model": config.dim_model, "chunk_size": config.chunk_size, "cameras": len(config.image_keys),
         "image_size": list(args.image_size), "batch_per_device": args.batch, "params": act.count_params(config)})

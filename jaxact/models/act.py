@@ -22,6 +22,7 @@ default, see :func:`act_norm_stats`). The pure entry points::
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
@@ -342,6 +343,67 @@ def _cudnn_attention_runs(dtype_name: str, q_shape: tuple, k_shape: tuple, maske
         return False
 
 
+# Training attention with probability dropout runs as fused Pallas kernels (attention.flash_attention) on a GPU
+# in 16-bit compute when they compile and agree with the unfused path on this shape; False keeps the unfused one.
+FUSED_ATTENTION = True
+
+
+def _use_fused_attention(q, k, key_mask, rate: float) -> bool:
+    """Fused training attention applies: GPU backend, 16-bit q, head dim a power of two in [16, 128], and the
+    kernels compile and match :func:`attention.attention` on this shape (probed once per shape)."""
+    head_dim = q.shape[-1]
+    return (FUSED_ATTENTION and jax.default_backend() == "gpu"
+            and jnp.dtype(q.dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+            and 16 <= head_dim <= 128 and head_dim & (head_dim - 1) == 0
+            and _fused_attention_matches(jnp.dtype(q.dtype).name, tuple(q.shape), tuple(k.shape),
+                                         key_mask is not None, float(rate)))
+
+
+@functools.lru_cache(maxsize=None)
+def _fused_attention_matches(dtype_name: str, q_shape: tuple, k_shape: tuple, masked: bool, rate: float,
+                             interpret: bool = False) -> bool:
+    """Compile the fused attention's forward and backward once on random inputs of these shapes and compare
+    output and gradients with the unfused :func:`attention.attention` (same keep mask): any refusal by the
+    compiler, or a mismatch beyond 16-bit rounding, means the unfused path. ``interpret`` is for the CPU test.
+
+    Called while a model is being traced; the probe runs on its own thread, outside that trace (JAX's trace
+    state is per thread)."""
+
+    def probe() -> bool:
+        dtype = jnp.dtype(dtype_name)
+        rng = np.random.default_rng(0)
+        q = jnp.asarray(rng.normal(size=q_shape) / math.sqrt(q_shape[-1]), dtype)
+        k, v = (jnp.asarray(rng.normal(size=k_shape), dtype) for _ in range(2))
+        key_mask = jnp.asarray((rng.random(k_shape[:2]) > 0.2) | (np.arange(k_shape[1]) == 0)) if masked else None
+        seed = jnp.array([12345, 678], jnp.uint32)
+        cotangent = jnp.asarray(rng.normal(size=q_shape), jnp.float32)
+
+        def loss_and_grads(fn):
+            loss = lambda q, k, v: jnp.sum(fn(q, k, v, key_mask, seed, rate).astype(jnp.float32) * cotangent)
+            return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))(q, k, v)
+
+        fused = loss_and_grads(functools.partial(attention.flash_attention, interpret=interpret))
+        unfused = loss_and_grads(attention.attention)
+        for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(unfused)):
+            a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+            if not np.isfinite(a).all() or np.abs(a - b).max() > 0.05 * (np.abs(b).max() + 1e-6):
+                return False
+        return True
+
+    key = f"{dtype_name} q{list(q_shape)} k{list(k_shape)} masked={masked} rate={rate}"
+    try:
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            FUSED_ATTENTION_PROBES[key] = "matches" if pool.submit(probe).result() else "mismatch"
+    except Exception as err:  # noqa: BLE001 - any refusal means: use the unfused path
+        FUSED_ATTENTION_PROBES[key] = f"{type(err).__name__}: {err}"[:300]
+    return FUSED_ATTENTION_PROBES[key] == "matches"
+
+
+# What each fused-attention probe found, by shape: "matches", "mismatch" or the compiler's refusal (benchmarks
+# print it, so a timing says which path ran).
+FUSED_ATTENTION_PROBES: dict[str, str] = {}
+
+
 class MultiheadAttention(nn.Module):
     """torch ``nn.MultiheadAttention`` (batch-first here): separate q/k/v inputs, softmax(q k^T / sqrt(d)) v.
 
@@ -374,7 +436,10 @@ class MultiheadAttention(nn.Module):
             # Training: dropout on the probabilities with a hashed keep mask and a recomputing backward pass
             # (jaxact.models.attention): no stored probabilities or masks, no separate random tensor.
             seed = jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32)
-            out = attention.attention(q, k, v, key_mask, seed, self.dropout)
+            if _use_fused_attention(q, k, key_mask, self.dropout):
+                out = attention.flash_attention(q, k, v, key_mask, seed, self.dropout)  # Pallas, fused
+            else:
+                out = attention.attention(q, k, v, key_mask, seed, self.dropout)
         elif _use_cudnn_attention(q, k, key_mask):
             # cuDNN's fused (flash) attention, softmax statistics in float32.
             mask = None if key_mask is None else key_mask[:, None, None, :]

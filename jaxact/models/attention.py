@@ -25,8 +25,9 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.experimental import pallas as pl
 
-__all__ = ["attention", "dropout_keep_mask", "reference_attention"]
+__all__ = ["attention", "dropout_keep_mask", "flash_attention", "reference_attention"]
 
 
 def _mix32(x):
@@ -134,3 +135,208 @@ def _attention_bwd(rate, has_mask, residuals, d_out):
 
 
 _attention.defvjp(_attention_fwd, _attention_bwd)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Fused (flash) attention in Pallas: the same function as :func:`attention`, keep mask included, in three kernels.
+#
+# The forward kernel walks the keys in blocks with an online softmax: scores, probabilities and the dropout mask
+# live in registers only. Dropout multiplies each probability after normalisation, so the running sum of the
+# undropped exponentials still normalises and the kept ones feed the output. The backward pass is flash
+# attention's: d_v and d_k from a kernel over key blocks, d_q from one over query blocks, each recomputing the
+# probabilities from the saved log-sum-exp; row_dot = <d_out, out> per row (with dropout too, since out already
+# holds the dropped probabilities). Sequences are padded to the block size; padded keys get a -1e30 bias, padded
+# queries zero rows and zero cotangents, so they add nothing. Runs on GPU (Triton) and, for the tests, in Pallas's
+# interpreter on any backend.
+
+_MASKED = -1e30
+
+
+def _keep(seed_ref, flat_base, rows, cols, key_len, rate):
+    """Keep mask (block_q, block_k) for rows / cols of one (batch, head): the same hash as
+    :func:`dropout_keep_mask` of the unpadded (B, H, Q, K) index."""
+    index = flat_base + rows[:, None].astype(jnp.uint32) * jnp.uint32(key_len) + cols[None, :].astype(jnp.uint32)
+    bits = _mix32(_mix32(index ^ seed_ref[0]) ^ seed_ref[1])
+    return bits >= jnp.uint32(min(int(round(rate * 2**32)), 2**32 - 1))
+
+
+def _flat_base(query_len, key_len, num_heads):
+    batch, head = pl.program_id(1), pl.program_id(2)
+    return ((batch * num_heads + head).astype(jnp.uint32) * jnp.uint32(query_len) * jnp.uint32(key_len))
+
+
+def _fwd_kernel(seed_ref, q_ref, k_ref, v_ref, bias_ref, out_ref, lse_ref, *, block_q, block_k, num_k_blocks,
+                rate, query_len, key_len, num_heads):
+    q_block = pl.program_id(0)
+    q = q_ref[pl.ds(q_block * block_q, block_q), :]
+    rows = q_block * block_q + jnp.arange(block_q)
+    flat_base = _flat_base(query_len, key_len, num_heads)
+
+    def body(j, carry):
+        acc, row_max, row_sum = carry
+        keys = pl.ds(j * block_k, block_k)
+        scores = jnp.dot(q, k_ref[keys, :].T, preferred_element_type=jnp.float32) + bias_ref[keys][None, :]
+        new_max = jnp.maximum(row_max, jnp.max(scores, axis=1))
+        correction = jnp.exp(row_max - new_max)
+        probs = jnp.exp(scores - new_max[:, None])
+        row_sum = correction * row_sum + jnp.sum(probs, axis=1)
+        if rate > 0.0:
+            probs = jnp.where(_keep(seed_ref, flat_base, rows, j * block_k + jnp.arange(block_k), key_len, rate),
+                              probs, 0.0)
+        v = v_ref[keys, :]
+        acc = correction[:, None] * acc + jnp.dot(probs.astype(v.dtype), v, preferred_element_type=jnp.float32)
+        return acc, new_max, row_sum
+
+    init = (jnp.zeros(q.shape, jnp.float32), jnp.full((block_q,), _MASKED, jnp.float32),
+            jnp.zeros((block_q,), jnp.float32))
+    acc, row_max, row_sum = lax.fori_loop(0, num_k_blocks, body, init)
+    out_ref[...] = (acc * (1.0 / ((1.0 - rate) * row_sum))[:, None]).astype(out_ref.dtype)
+    lse_ref[...] = row_max + jnp.log(row_sum)
+
+
+def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, bias_ref, d_out_ref, lse_ref, row_dot_ref, d_k_ref, d_v_ref, *,
+                 block_q, block_k, num_q_blocks, rate, query_len, key_len, num_heads):
+    k_block = pl.program_id(0)
+    own = pl.ds(k_block * block_k, block_k)
+    k, v, bias = k_ref[own, :], v_ref[own, :], bias_ref[own]
+    cols = k_block * block_k + jnp.arange(block_k)
+    flat_base = _flat_base(query_len, key_len, num_heads)
+    scale = 1.0 / (1.0 - rate)
+
+    def body(i, carry):
+        d_k, d_v = carry
+        queries = pl.ds(i * block_q, block_q)
+        q, d_out = q_ref[queries, :], d_out_ref[queries, :]
+        scores = jnp.dot(q, k.T, preferred_element_type=jnp.float32) + bias[None, :]
+        probs = jnp.exp(scores - lse_ref[queries][:, None])
+        d_dropped = jnp.dot(d_out, v.T, preferred_element_type=jnp.float32)
+        if rate > 0.0:
+            keep = _keep(seed_ref, flat_base, i * block_q + jnp.arange(block_q), cols, key_len, rate)
+            dropped = jnp.where(keep, probs * scale, 0.0)
+            d_probs = jnp.where(keep, d_dropped * scale, 0.0)
+        else:
+            dropped, d_probs = probs, d_dropped
+        d_v = d_v + jnp.dot(dropped.astype(d_out.dtype).T, d_out, preferred_element_type=jnp.float32)
+        d_scores = (probs * (d_probs - row_dot_ref[queries][:, None])).astype(q.dtype)
+        d_k = d_k + jnp.dot(d_scores.T, q, preferred_element_type=jnp.float32)
+        return d_k, d_v
+
+    zeros = jnp.zeros(k.shape, jnp.float32)
+    d_k, d_v = lax.fori_loop(0, num_q_blocks, body, (zeros, zeros))
+    d_k_ref[...] = d_k.astype(d_k_ref.dtype)
+    d_v_ref[...] = d_v.astype(d_v_ref.dtype)
+
+
+def _dq_kernel(seed_ref, q_ref, k_ref, v_ref, bias_ref, d_out_ref, lse_ref, row_dot_ref, d_q_ref, *,
+               block_q, block_k, num_k_blocks, rate, query_len, key_len, num_heads):
+    q_block = pl.program_id(0)
+    own = pl.ds(q_block * block_q, block_q)
+    q, d_out, lse, row_dot = q_ref[own, :], d_out_ref[own, :], lse_ref[own], row_dot_ref[own]
+    rows = q_block * block_q + jnp.arange(block_q)
+    flat_base = _flat_base(query_len, key_len, num_heads)
+    scale = 1.0 / (1.0 - rate)
+
+    def body(j, d_q):
+        keys = pl.ds(j * block_k, block_k)
+        k = k_ref[keys, :]
+        scores = jnp.dot(q, k.T, preferred_element_type=jnp.float32) + bias_ref[keys][None, :]
+        probs = jnp.exp(scores - lse[:, None])
+        d_probs = jnp.dot(d_out, v_ref[keys, :].T, preferred_element_type=jnp.float32)
+        if rate > 0.0:
+            keep = _keep(seed_ref, flat_base, rows, j * block_k + jnp.arange(block_k), key_len, rate)
+            d_probs = jnp.where(keep, d_probs * scale, 0.0)
+        d_scores = (probs * (d_probs - row_dot[:, None])).astype(k.dtype)
+        return d_q + jnp.dot(d_scores, k, preferred_element_type=jnp.float32)
+
+    d_q = lax.fori_loop(0, num_k_blocks, body, jnp.zeros(q.shape, jnp.float32))
+    d_q_ref[...] = d_q.astype(d_q_ref.dtype)
+
+
+def _round_up(n, m):
+    return -(-n // m) * m
+
+
+def _compiler_params(num_warps, num_stages):
+    from jax.experimental.pallas import triton as plgpu  # noqa: PLC0415 - the GPU backend, only when compiling
+    params = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams")
+    return params(num_warps=num_warps, num_stages=num_stages)
+
+
+def _fused_call(kernel, grid_len, out_shapes, out_block, args, *, static, interpret, name):
+    """pallas_call over the grid (grid_len, B, H) with q-like (B, L, H, D) inputs whole per (batch, head)."""
+    seed, q, k, v, bias, *rest = args
+    whole = lambda x: pl.BlockSpec((None, x.shape[1], None, x.shape[3]), lambda _, b, h: (b, 0, h, 0))
+    per_row = lambda x: pl.BlockSpec((None, None, x.shape[2]), lambda _, b, h: (b, h, 0))
+    in_specs = [pl.BlockSpec((2,), lambda *_: (0,)), whole(q), whole(k), whole(v),
+                pl.BlockSpec((None, bias.shape[1]), lambda _, b, h: (b, 0))]
+    in_specs += [whole(x) if x.ndim == 4 else per_row(x) for x in rest]
+    return pl.pallas_call(
+        functools.partial(kernel, **static), grid=(grid_len, q.shape[0], q.shape[2]), in_specs=in_specs,
+        out_specs=out_block, out_shape=out_shapes, interpret=interpret, name=name,
+        **({} if interpret else {"compiler_params": _compiler_params(4, 2)}))(*args)
+
+
+def flash_attention(q, k, v, key_mask=None, seed=None, rate: float = 0.0, *, block_q: int = 64,
+                    block_k: int = 64, interpret: bool = False):
+    """:func:`attention` (same arguments, same keep mask, same result up to float rounding) as fused Pallas
+    kernels: memory O(B H L) instead of O(B H Q K). ``interpret`` runs the kernels in Pallas's interpreter (tests
+    on CPU). Block sizes are powers of two >= 16; sequences are padded to them."""
+    if rate > 0.0 and seed is None:
+        raise ValueError("flash_attention: dropout rate > 0 needs a seed (2 uint32 words)")
+    seed = jnp.zeros((2,), jnp.uint32) if seed is None else jnp.asarray(seed, jnp.uint32)
+    if key_mask is None:
+        key_mask = jnp.ones(k.shape[:2], bool)
+    return _flash(q, k, v, key_mask, seed, float(rate), int(block_q), int(block_k), bool(interpret))
+
+
+def _flash_setup(q, k, key_mask, block_q, block_k):
+    query_len, key_len = q.shape[1], k.shape[1]
+    q_pad, k_pad = _round_up(query_len, block_q), _round_up(key_len, block_k)
+    bias = jnp.where(key_mask, 0.0, _MASKED).astype(jnp.float32)
+    bias = jnp.pad(bias, ((0, 0), (0, k_pad - key_len)), constant_values=_MASKED)
+    pad = lambda x, n: jnp.pad(x, ((0, 0), (0, n - x.shape[1]), (0, 0), (0, 0)))
+    static = dict(rate=None, query_len=query_len, key_len=key_len, num_heads=q.shape[2])
+    return q_pad, k_pad, bias, pad, static
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
+def _flash(q, k, v, key_mask, seed, rate, block_q, block_k, interpret):
+    return _flash_fwd(q, k, v, key_mask, seed, rate, block_q, block_k, interpret)[0]
+
+
+def _flash_fwd(q, k, v, key_mask, seed, rate, block_q, block_k, interpret):
+    q_pad, k_pad, bias, pad, static = _flash_setup(q, k, key_mask, block_q, block_k)
+    static.update(rate=rate, block_q=block_q, block_k=block_k, num_k_blocks=k_pad // block_k)
+    batch, _, heads, dim = q.shape
+    qp, kp, vp = pad(q, q_pad), pad(k, k_pad), pad(v, k_pad)
+    out_block = [pl.BlockSpec((None, block_q, None, dim), lambda i, b, h: (b, i, h, 0)),
+                 pl.BlockSpec((None, None, block_q), lambda i, b, h: (b, h, i))]
+    out_shapes = [jax.ShapeDtypeStruct(qp.shape, q.dtype), jax.ShapeDtypeStruct((batch, heads, q_pad), jnp.float32)]
+    out, lse = _fused_call(_fwd_kernel, q_pad // block_q, out_shapes, out_block, (seed, qp, kp, vp, bias),
+                           static=static, interpret=interpret, name="jaxact_flash_fwd")
+    out = out[:, :q.shape[1]]
+    return out, (q, k, v, key_mask, seed, out, lse)
+
+
+def _flash_bwd(rate, block_q, block_k, interpret, residuals, d_out):
+    q, k, v, key_mask, seed, out, lse = residuals
+    q_pad, k_pad, bias, pad, static = _flash_setup(q, k, key_mask, block_q, block_k)
+    static.update(rate=rate, block_q=block_q, block_k=block_k)
+    dim = q.shape[3]
+    row_dot = jnp.einsum("bqhd,bqhd->bhq", d_out.astype(jnp.float32), out.astype(jnp.float32))
+    row_dot = jnp.pad(row_dot, ((0, 0), (0, 0), (0, q_pad - q.shape[1])))
+    args = (seed, pad(q, q_pad), pad(k, k_pad), pad(v, k_pad), bias, pad(d_out.astype(q.dtype), q_pad), lse, row_dot)
+    kv_block = pl.BlockSpec((None, block_k, None, dim), lambda j, b, h: (b, j, h, 0))
+    kv_shape = jax.ShapeDtypeStruct(args[2].shape, k.dtype)
+    d_k, d_v = _fused_call(
+        _dkdv_kernel, k_pad // block_k, [kv_shape, kv_shape], [kv_block, kv_block], args,
+        static=dict(static, num_q_blocks=q_pad // block_q), interpret=interpret, name="jaxact_flash_dkdv")
+    d_q = _fused_call(
+        _dq_kernel, q_pad // block_q, jax.ShapeDtypeStruct(args[1].shape, q.dtype),
+        pl.BlockSpec((None, block_q, None, dim), lambda i, b, h: (b, i, h, 0)), args,
+        static=dict(static, num_k_blocks=k_pad // block_k), interpret=interpret, name="jaxact_flash_dq")
+    key_len, query_len = k.shape[1], q.shape[1]
+    return (d_q[:, :query_len], d_k[:, :key_len].astype(k.dtype), d_v[:, :key_len].astype(v.dtype), None, None)
+
+
+_flash.defvjp(_flash_fwd, _flash_bwd)
