@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxact.models.attention import attention, dropout_keep_mask, reference_attention
+from jaxact.models.attention import attention, dropout_keep_mask, flash_attention, reference_attention
 
 B, Q, K, H, D = 2, 5, 7, 3, 4
 
@@ -76,3 +76,58 @@ def test_dropout_needs_a_seed():
     q, k, v, _ = _inputs()
     with pytest.raises(ValueError, match="seed"):
         attention(q, k, v, None, None, 0.1)
+
+
+# The fused Pallas kernels (flash_attention) run here in Pallas's interpreter; on a GPU they compile with Triton.
+# Lengths that are not multiples of the blocks exercise the padding of queries and keys.
+@pytest.mark.parametrize("rate", [0.0, 0.1])
+@pytest.mark.parametrize("masked", [False, True])
+def test_fused_attention_equals_the_unfused_one_in_value_and_gradient(rate, masked):
+    rng = np.random.default_rng(3)
+    q_len, k_len = 37, 21  # blocks of 16: 3 query blocks (11 padded rows), 2 key blocks (11 padded keys)
+    q = jnp.asarray(rng.normal(size=(B, q_len, H, 16)) / 4, jnp.float32)
+    k, v = (jnp.asarray(rng.normal(size=(B, k_len, H, 16)), jnp.float32) for _ in range(2))
+    key_mask = jnp.asarray(rng.random((B, k_len)) > 0.4).at[:, 0].set(True) if masked else None
+    seed = jnp.array([99, 7], jnp.uint32)
+    weights = jnp.asarray(rng.normal(size=q.shape), jnp.float32)
+
+    def loss(fn):
+        return lambda q, k, v: jnp.sum(fn(q, k, v, key_mask, seed, rate) * weights)
+
+    fused = loss(lambda *a: flash_attention(*a, block_q=16, block_k=16, interpret=True))
+    unfused = loss(attention)
+    np.testing.assert_allclose(fused(q, k, v), unfused(q, k, v), rtol=1e-5)
+    for got, want in zip(jax.grad(fused, (0, 1, 2))(q, k, v), jax.grad(unfused, (0, 1, 2))(q, k, v)):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_fused_attention_in_bfloat16_follows_the_float32_result():
+    q, k, v, key_mask = _inputs(dtype=jnp.float32)
+    q, k, v = (jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, 16 - D))) for x in (q, k, v))  # head dim 16
+    seed = jnp.array([7, 8], jnp.uint32)
+    want = attention(q, k, v, key_mask, seed, 0.1)
+    got = flash_attention(*(x.astype(jnp.bfloat16) for x in (q, k, v)), key_mask, seed, 0.1, block_q=16,
+                          block_k=16, interpret=True)
+    assert got.dtype == jnp.bfloat16 and got.shape == want.shape
+    np.testing.assert_allclose(np.asarray(got, np.float32), want, atol=0.05)
+
+
+def test_fused_attention_needs_a_seed_for_dropout():
+    q, k, v, _ = _inputs()
+    with pytest.raises(ValueError, match="seed"):
+        flash_attention(q, k, v, None, None, 0.1, interpret=True)
+
+
+def test_act_takes_the_fused_path_only_where_it_compiles_and_matches():
+    from jaxact.models import act
+
+    q = jnp.zeros((2, 24, 2, 16), jnp.bfloat16)
+    assert not act._use_fused_attention(q, q, None, 0.1)  # not a GPU backend: the unfused path
+    # The probe itself (interpreted here): compiles both paths on random inputs of the shape and compares.
+    assert act._fused_attention_matches("bfloat16", (2, 24, 2, 16), (2, 20, 2, 16), True, 0.1, interpret=True)
+    key = "bfloat16 q[2, 24, 2, 16] k[2, 20, 2, 16] masked=True rate=0.1"
+    assert act.FUSED_ATTENTION_PROBES[key] == "matches"
+    # Shapes that cannot run (q and k of different head dims): the refusal is recorded and the answer is False,
+    # never an exception.
+    assert not act._fused_attention_matches("bfloat16", (2, 24, 2, 12), (2, 20, 2, 16), False, 0.1, interpret=True)
+    assert act.FUSED_ATTENTION_PROBES["bfloat16 q[2, 24, 2, 12] k[2, 20, 2, 16] masked=False rate=0.1"] != "matches"
