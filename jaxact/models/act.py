@@ -349,10 +349,10 @@ FUSED_ATTENTION = True
 
 
 def _use_fused_attention(q, k, key_mask, rate: float) -> bool:
-    """Fused training attention applies: GPU backend, 16-bit q, head dim a power of two in [16, 128], and the
+    """Fused training attention applies: allowed here (not a step sharded over several devices), GPU backend, 16-bit q, head dim a power of two in [16, 128], and the
     kernels compile and match :func:`attention.attention` on this shape (probed once per shape)."""
     head_dim = q.shape[-1]
-    return (FUSED_ATTENTION and jax.default_backend() == "gpu"
+    return (FUSED_ATTENTION and attention.fused_kernels_allowed() and jax.default_backend() == "gpu"
             and jnp.dtype(q.dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
             and 16 <= head_dim <= 128 and head_dim & (head_dim - 1) == 0
             and _fused_attention_matches(jnp.dtype(q.dtype).name, tuple(q.shape), tuple(k.shape),

@@ -20,6 +20,8 @@ torch's, as no JAX dropout's are.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 
 import jax
@@ -150,6 +152,25 @@ _attention.defvjp(_attention_fwd, _attention_bwd)
 # interpreter on any backend.
 
 _MASKED = -1e30
+
+# The kernels are custom calls that XLA cannot partition: inside a step sharded over several devices they would
+# run replicated on gathered inputs. A step traced for a multi-device mesh turns them off with
+# ``allow_fused_kernels(False)``; ``fused_kernels_allowed()`` is what callers check.
+_FUSED_KERNELS_ALLOWED = contextvars.ContextVar("jaxact_fused_kernels_allowed", default=True)
+
+
+def fused_kernels_allowed() -> bool:
+    return _FUSED_KERNELS_ALLOWED.get()
+
+
+@contextlib.contextmanager
+def allow_fused_kernels(allowed: bool):
+    """Within this block (e.g. while a step is traced), :func:`fused_kernels_allowed` returns ``allowed``."""
+    token = _FUSED_KERNELS_ALLOWED.set(bool(allowed))
+    try:
+        yield
+    finally:
+        _FUSED_KERNELS_ALLOWED.reset(token)
 
 
 def _keep(seed_ref, flat_base, rows, cols, key_len, rate):

@@ -46,6 +46,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxact.features import ACTION, ACTION_IS_PAD, OBS_STATE
+from jaxact.models import attention
 
 __all__ = [
     "TrainConfig",
@@ -368,7 +369,9 @@ def make_train_step(
             variables = {"params": params, **state.constants}
             if dtype != jnp.float32:
                 variables = _cast_floating(variables, dtype)
-            loss, metrics = loss_fn(variables, batch, step_rng, True)
+            # Fused kernels (custom calls) only where the step runs on one device: XLA cannot split them.
+            with attention.allow_fused_kernels(mesh.devices.size == 1):
+                loss, metrics = loss_fn(variables, batch, step_rng, True)
             return jnp.asarray(loss, jnp.float32), metrics
 
         (loss, metrics), grads = jax.value_and_grad(objective, has_aux=True)(state.params)

@@ -131,3 +131,16 @@ def test_act_takes_the_fused_path_only_where_it_compiles_and_matches():
     # never an exception.
     assert not act._fused_attention_matches("bfloat16", (2, 24, 2, 12), (2, 20, 2, 16), False, 0.1, interpret=True)
     assert act.FUSED_ATTENTION_PROBES["bfloat16 q[2, 24, 2, 12] k[2, 20, 2, 16] masked=False rate=0.1"] != "matches"
+
+
+def test_a_step_sharded_over_several_devices_turns_the_fused_kernels_off():
+    from jaxact.models.attention import allow_fused_kernels, fused_kernels_allowed
+
+    assert fused_kernels_allowed()
+    with allow_fused_kernels(False):
+        assert not fused_kernels_allowed()
+        from jaxact.models import act
+
+        q = jnp.zeros((2, 24, 2, 16), jnp.bfloat16)
+        assert not act._use_fused_attention(q, q, None, 0.1)
+    assert fused_kernels_allowed()
