@@ -177,7 +177,11 @@ def _keep(seed_ref, flat_base, rows, cols, key_len, rate):
     """Keep mask (block_q, block_k) for rows / cols of one (batch, head): the same hash as
     :func:`dropout_keep_mask` of the unpadded (B, H, Q, K) index."""
     index = flat_base + rows[:, None].astype(jnp.uint32) * jnp.uint32(key_len) + cols[None, :].astype(jnp.uint32)
-    bits = _mix32(_mix32(index ^ seed_ref[0]) ^ seed_ref[1])
+    seed = seed_ref[...]  # (2,): each word picked by a masked sum (a vector load and a reduction, no scalar load)
+    first = jnp.arange(2) == 0
+    seed0 = jnp.sum(jnp.where(first, seed, jnp.uint32(0)))
+    seed1 = jnp.sum(jnp.where(first, jnp.uint32(0), seed))
+    bits = _mix32(_mix32(index ^ seed0) ^ seed1)
     return bits >= jnp.uint32(min(int(round(rate * 2**32)), 2**32 - 1))
 
 
