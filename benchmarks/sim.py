@@ -172,6 +172,8 @@ def main(argv=None):
     parser.add_argument("--act-batch", type=int, default=500)
     parser.add_argument("--act-tiny", action="store_true", help="a small ACT (CPU smoke runs)")
     parser.add_argument("--act-only", action="store_true", help="only the ACT evaluation (needs --act-episodes)")
+    parser.add_argument("--solver-iterations", type=int, default=None,
+                        help="override so101.SOLVER_ITERATIONS (a same-run A/B; check physics with sim_fidelity.py)")
     parser.add_argument("--solver-ls-iterations", type=int, default=None,
                         help="override so101.SOLVER_LS_ITERATIONS for MJX and the CPU baseline alike (A/B runs)")
     parser.add_argument("--devices", type=int, default=1,
@@ -184,6 +186,8 @@ def main(argv=None):
 
     if args.solver_ls_iterations is not None:
         so101.SOLVER_LS_ITERATIONS = args.solver_ls_iterations
+    if args.solver_iterations is not None:
+        so101.SOLVER_ITERATIONS = args.solver_iterations
     if args.act_only:
         if not args.act_episodes:
             parser.error("--act-only needs --act-episodes N")
