@@ -2,8 +2,6 @@
 tests/conftest.py) give the single-device run's losses and parameters; batches are split, never silently
 replicated; the host batch becomes a global array through the same code a multi-process job runs."""
 
-import dataclasses
-
 import jax
 import numpy as np
 import pytest
