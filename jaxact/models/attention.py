@@ -55,8 +55,12 @@ def dropout_keep_mask(seed: jax.Array, shape: tuple[int, ...], rate: float) -> j
         index = index + lax.broadcasted_iota(jnp.uint32, shape, axis) * jnp.uint32(stride)
         stride *= shape[axis]
     bits = _mix32(_mix32(index ^ seed[0]) ^ seed[1])
-    threshold = min(int(round(rate * 2**32)), 2**32 - 1)
-    return bits >= jnp.uint32(threshold)
+    return bits >= _keep_threshold(rate)
+
+
+def _keep_threshold(rate: float):
+    """uint32 threshold: a hash at or above it keeps its element (probability 1 - rate, to 2**-32)."""
+    return jnp.uint32(min(int(round(rate * 2**32)), 2**32 - 1))
 
 
 def _scores(q, k, key_mask):
@@ -182,7 +186,7 @@ def _keep(seed_ref, flat_base, rows, cols, key_len, rate):
     seed0 = jnp.sum(jnp.where(first, seed, jnp.uint32(0)))
     seed1 = jnp.sum(jnp.where(first, jnp.uint32(0), seed))
     bits = _mix32(_mix32(index ^ seed0) ^ seed1)
-    return bits >= jnp.uint32(min(int(round(rate * 2**32)), 2**32 - 1))
+    return bits >= _keep_threshold(rate)
 
 
 def _flat_base(query_len, key_len, num_heads):
@@ -309,6 +313,10 @@ def flash_attention(q, k, v, key_mask=None, seed=None, rate: float = 0.0, *, blo
     if rate > 0.0 and seed is None:
         raise ValueError("flash_attention: dropout rate > 0 needs a seed (2 uint32 words)")
     seed = jnp.zeros((2,), jnp.uint32) if seed is None else jnp.asarray(seed, jnp.uint32)
+    batch, query_len, heads, _ = q.shape
+    if batch * heads * query_len * k.shape[1] >= 2**32:
+        raise ValueError(f"flash_attention: {batch}x{heads}x{query_len}x{k.shape[1]} scores; the keep mask indexes "
+                         f"at most 2**32 - 1")
     if key_mask is None:
         key_mask = jnp.ones(k.shape[:2], bool)
     return _flash(q, k, v, key_mask, seed, float(rate), int(block_q), int(block_k), bool(interpret))

@@ -144,3 +144,9 @@ def test_a_step_sharded_over_several_devices_turns_the_fused_kernels_off():
         q = jnp.zeros((2, 24, 2, 16), jnp.bfloat16)
         assert not act._use_fused_attention(q, q, None, 0.1)
     assert fused_kernels_allowed()
+
+
+def test_fused_attention_refuses_more_scores_than_the_keep_mask_can_index():
+    q = jax.ShapeDtypeStruct((2**12, 2**10, 1, 16), jnp.bfloat16)  # 2**32 scores against as many keys
+    with pytest.raises(ValueError, match="2\\*\\*32"):
+        jax.eval_shape(lambda q: flash_attention(q, q, q, None, jnp.zeros(2, jnp.uint32), 0.1, interpret=True), q)
