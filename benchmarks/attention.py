@@ -58,9 +58,7 @@ def main(argv=None) -> int:
         probe = act._fused_attention_matches(dtype.name, q_shape, k_shape, masked, 0.1, interpret=interpret)
         line = {"benchmark": "attention", "shape": name, "q": list(q_shape), "k": list(k_shape), "masked": masked,
                 "dtype": dtype.name, "layers_per_step": args.layers, "device": jax.devices()[0].device_kind,
-                "jax": jax.__version__, "fused_probe": probe,
-                "probe_detail": next(iter(act.FUSED_ATTENTION_PROBES.values()), None) if args.tiny else
-                dict(act.FUSED_ATTENTION_PROBES)}
+                "jax": jax.__version__, "fused_probe": probe, "probes": dict(act.FUSED_ATTENTION_PROBES)}
         grads = {}
         for path, fn in (("unfused", attention.attention),
                          ("fused", functools.partial(attention.flash_attention, interpret=interpret))):

@@ -310,6 +310,11 @@ def _layer_norm(name: str, dtype) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=LAYER_NORM_EPS, use_fast_variance=False, dtype=dtype, name=name)
 
 
+def _gpu_16bit(x) -> bool:
+    """A GPU backend and bf16 / fp16 ``x``: where the fused attention paths apply at all."""
+    return jax.default_backend() == "gpu" and jnp.dtype(x.dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+
+
 def _use_cudnn_attention(q, k, key_mask) -> bool:
     """cuDNN flash attention applies to these (B, L, H, hd) q / k: a GPU backend, 16-bit compute, hd a multiple
     of 8 up to 128, and cuDNN compiles and runs this shape (probed once per shape).
@@ -317,9 +322,18 @@ def _use_cudnn_attention(q, k, key_mask) -> bool:
     float32 (the LeRobot parity mode) and CPU keep the explicit softmax(q k^T) v path.
     """
     head_dim = q.shape[-1]
-    return (jax.default_backend() == "gpu" and jnp.dtype(q.dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
-            and head_dim % 8 == 0 and head_dim <= 128
+    return (_gpu_16bit(q) and head_dim % 8 == 0 and head_dim <= 128
             and _cudnn_attention_runs(jnp.dtype(q.dtype).name, tuple(q.shape), tuple(k.shape), key_mask is not None))
+
+
+def _probe_outside_trace(probe) -> bool:
+    """Run ``probe() -> bool`` (compiles and runs small programs) on its own thread: a probe asked while a model
+    is being traced then runs outside that trace (JAX's trace state is per thread). Any exception means False."""
+    try:
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            return bool(pool.submit(probe).result())
+    except Exception:  # noqa: BLE001 - any refusal means: use the XLA path
+        return False
 
 
 @functools.lru_cache(maxsize=None)
@@ -327,20 +341,17 @@ def _cudnn_attention_runs(dtype_name: str, q_shape: tuple, k_shape: tuple, maske
                           implementation: str = "cudnn") -> bool:
     """Compile and run ``jax.nn.dot_product_attention`` once on ones of these shapes: some cuDNN / driver / card /
     shape combinations are refused at trace time, others only at compile time; either means the XLA path.
+    ``implementation`` is there for the CPU test of this mechanism."""
 
-    Called while a model is being traced: ``ensure_compile_time_eval`` runs the probe now instead of staging it
-    into the caller's jaxpr. ``implementation`` is there for the CPU test of this mechanism.
-    """
-    try:
-        with jax.ensure_compile_time_eval():
-            dtype = jnp.dtype(dtype_name)
-            q, k = np.ones(q_shape, dtype), np.ones(k_shape, dtype)
-            mask = np.ones((k_shape[0], 1, 1, k_shape[1]), bool) if masked else None
-            out = jax.jit(lambda q, k: jax.nn.dot_product_attention(
-                q, k, k, mask=mask, implementation=implementation))(q, k)
-            return bool(np.isfinite(np.asarray(out, np.float32)).all())
-    except Exception:  # noqa: BLE001 - any refusal means: use the XLA path
-        return False
+    def probe() -> bool:
+        dtype = jnp.dtype(dtype_name)
+        q, k = np.ones(q_shape, dtype), np.ones(k_shape, dtype)
+        mask = np.ones((k_shape[0], 1, 1, k_shape[1]), bool) if masked else None
+        out = jax.jit(lambda q, k: jax.nn.dot_product_attention(
+            q, k, k, mask=mask, implementation=implementation))(q, k)
+        return bool(np.isfinite(np.asarray(out, np.float32)).all())
+
+    return _probe_outside_trace(probe)
 
 
 # Training attention with probability dropout runs as fused Pallas kernels (attention.flash_attention) on a GPU
@@ -349,11 +360,11 @@ FUSED_ATTENTION = True
 
 
 def _use_fused_attention(q, k, key_mask, rate: float) -> bool:
-    """Fused training attention applies: allowed here (not a step sharded over several devices), GPU backend, 16-bit q, head dim a power of two in [16, 128], and the
-    kernels compile and match :func:`attention.attention` on this shape (probed once per shape)."""
+    """Fused training attention applies: allowed here (not a step sharded over several devices), GPU backend,
+    16-bit q, head dim a power of two in [16, 128], and the kernels compile and match :func:`attention.attention`
+    on this shape (probed once per shape)."""
     head_dim = q.shape[-1]
-    return (FUSED_ATTENTION and attention.fused_kernels_allowed() and jax.default_backend() == "gpu"
-            and jnp.dtype(q.dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+    return (FUSED_ATTENTION and attention.fused_kernels_allowed() and _gpu_16bit(q)
             and 16 <= head_dim <= 128 and head_dim & (head_dim - 1) == 0
             and _fused_attention_matches(jnp.dtype(q.dtype).name, tuple(q.shape), tuple(k.shape),
                                          key_mask is not None, float(rate)))
@@ -364,10 +375,7 @@ def _fused_attention_matches(dtype_name: str, q_shape: tuple, k_shape: tuple, ma
                              interpret: bool = False) -> bool:
     """Compile the fused attention's forward and backward once on random inputs of these shapes and compare
     output and gradients with the unfused :func:`attention.attention` (same keep mask): any refusal by the
-    compiler, or a mismatch beyond 16-bit rounding, means the unfused path. ``interpret`` is for the CPU test.
-
-    Called while a model is being traced; the probe runs on its own thread, outside that trace (JAX's trace
-    state is per thread)."""
+    compiler, or a mismatch beyond 16-bit rounding, means the unfused path. ``interpret`` is for the CPU test."""
 
     def probe() -> bool:
         dtype = jnp.dtype(dtype_name)
@@ -391,12 +399,15 @@ def _fused_attention_matches(dtype_name: str, q_shape: tuple, k_shape: tuple, ma
         return True
 
     key = f"{dtype_name} q{list(q_shape)} k{list(k_shape)} masked={masked} rate={rate}"
-    try:
-        with concurrent.futures.ThreadPoolExecutor(1) as pool:
-            FUSED_ATTENTION_PROBES[key] = "matches" if pool.submit(probe).result() else "mismatch"
-    except Exception as err:  # noqa: BLE001 - any refusal means: use the unfused path
-        FUSED_ATTENTION_PROBES[key] = f"{type(err).__name__}: {err}"[:300]
-    return FUSED_ATTENTION_PROBES[key] == "matches"
+
+    def recorded() -> bool:  # the outcome, or the compiler's refusal, for FUSED_ATTENTION_PROBES
+        try:
+            FUSED_ATTENTION_PROBES[key] = "matches" if probe() else "mismatch"
+        except Exception as err:  # noqa: BLE001 - any refusal means: use the unfused path
+            FUSED_ATTENTION_PROBES[key] = f"{type(err).__name__}: {err}"[:300]
+        return FUSED_ATTENTION_PROBES[key] == "matches"
+
+    return _probe_outside_trace(recorded)
 
 
 # What each fused-attention probe found, by shape: "matches", "mismatch" or the compiler's refusal (benchmarks

@@ -47,8 +47,7 @@ def dropout_keep_mask(seed: jax.Array, shape: tuple[int, ...], rate: float) -> j
     size = 1
     for dim in shape:
         size *= dim
-    if size >= 2**32:
-        raise ValueError(f"dropout_keep_mask: {size} elements; at most 2**32 - 1 are indexed")
+    _check_indexable(size, "dropout_keep_mask")
     index = jnp.zeros(shape, jnp.uint32)
     stride = 1
     for axis in reversed(range(len(shape))):
@@ -56,6 +55,12 @@ def dropout_keep_mask(seed: jax.Array, shape: tuple[int, ...], rate: float) -> j
         stride *= shape[axis]
     bits = _mix32(_mix32(index ^ seed[0]) ^ seed[1])
     return bits >= _keep_threshold(rate)
+
+
+def _check_indexable(size: int, caller: str) -> None:
+    """The keep mask hashes a uint32 flat index: more elements would wrap it."""
+    if size >= 2**32:
+        raise ValueError(f"{caller}: {size} attention probabilities; the keep mask indexes at most 2**32 - 1")
 
 
 def _keep_threshold(rate: float):
@@ -88,14 +93,20 @@ def attention(q, k, v, key_mask=None, seed=None, rate: float = 0.0):
     row needs at least one); seed (2,) uint32, needed when ``rate > 0``. Returns (B, Q, H, D) in q's dtype.
     Softmax statistics and accumulation are float32 whatever the input dtype.
     """
-    if rate > 0.0 and seed is None:
-        raise ValueError("attention: dropout rate > 0 needs a seed (2 uint32 words)")
-    if seed is None:
-        seed = jnp.zeros((2,), jnp.uint32)
     has_mask = key_mask is not None
-    if key_mask is None:
-        key_mask = jnp.ones(k.shape[:2], bool)
-    return _attention(q, k, v, key_mask, jnp.asarray(seed, jnp.uint32), float(rate), has_mask)
+    key_mask, seed = _dropout_arguments("attention", q, k, key_mask, seed, rate)
+    return _attention(q, k, v, key_mask, seed, float(rate), has_mask)
+
+
+def _dropout_arguments(caller: str, q, k, key_mask, seed, rate: float):
+    """(key_mask (B, K) bool, all True when None; seed (2,) uint32, zeros when None), checked for ``caller``."""
+    if rate > 0.0 and seed is None:
+        raise ValueError(f"{caller}: dropout rate > 0 needs a seed (2 uint32 words)")
+    if rate > 0.0:
+        batch, query_len, heads, _ = q.shape
+        _check_indexable(batch * heads * query_len * k.shape[1], caller)
+    seed = jnp.zeros((2,), jnp.uint32) if seed is None else jnp.asarray(seed, jnp.uint32)
+    return (jnp.ones(k.shape[:2], bool) if key_mask is None else key_mask), seed
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6))
@@ -194,8 +205,9 @@ def _flat_base(query_len, key_len, num_heads):
     return ((batch * num_heads + head).astype(jnp.uint32) * jnp.uint32(query_len) * jnp.uint32(key_len))
 
 
-def _fwd_kernel(seed_ref, q_ref, k_ref, v_ref, bias_ref, out_ref, lse_ref, *, block_q, block_k, num_k_blocks,
-                rate, query_len, key_len, num_heads):
+def _fwd_kernel(seed_ref, q_ref, k_ref, v_ref, bias_ref, out_ref, lse_ref, *, block_q, block_k, num_q_blocks,
+                num_k_blocks, rate, query_len, key_len, num_heads):
+    del num_q_blocks  # the grid's length
     q_block = pl.program_id(0)
     q = q_ref[pl.ds(q_block * block_q, block_q), :]
     rows = q_block * block_q + jnp.arange(block_q)
@@ -224,7 +236,8 @@ def _fwd_kernel(seed_ref, q_ref, k_ref, v_ref, bias_ref, out_ref, lse_ref, *, bl
 
 
 def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, bias_ref, d_out_ref, lse_ref, row_dot_ref, d_k_ref, d_v_ref, *,
-                 block_q, block_k, num_q_blocks, rate, query_len, key_len, num_heads):
+                 block_q, block_k, num_q_blocks, num_k_blocks, rate, query_len, key_len, num_heads):
+    del num_k_blocks  # the grid's length
     k_block = pl.program_id(0)
     own = pl.ds(k_block * block_k, block_k)
     k, v, bias = k_ref[own, :], v_ref[own, :], bias_ref[own]
@@ -257,7 +270,8 @@ def _dkdv_kernel(seed_ref, q_ref, k_ref, v_ref, bias_ref, d_out_ref, lse_ref, ro
 
 
 def _dq_kernel(seed_ref, q_ref, k_ref, v_ref, bias_ref, d_out_ref, lse_ref, row_dot_ref, d_q_ref, *,
-               block_q, block_k, num_k_blocks, rate, query_len, key_len, num_heads):
+               block_q, block_k, num_q_blocks, num_k_blocks, rate, query_len, key_len, num_heads):
+    del num_q_blocks  # the grid's length
     q_block = pl.program_id(0)
     own = pl.ds(q_block * block_q, block_q)
     q, d_out, lse, row_dot = q_ref[own, :], d_out_ref[own, :], lse_ref[own], row_dot_ref[own]
@@ -310,26 +324,24 @@ def flash_attention(q, k, v, key_mask=None, seed=None, rate: float = 0.0, *, blo
     """:func:`attention` (same arguments, same keep mask, same result up to float rounding) as fused Pallas
     kernels: memory O(B H L) instead of O(B H Q K). ``interpret`` runs the kernels in Pallas's interpreter (tests
     on CPU). Block sizes are powers of two >= 16; sequences are padded to them."""
-    if rate > 0.0 and seed is None:
-        raise ValueError("flash_attention: dropout rate > 0 needs a seed (2 uint32 words)")
-    seed = jnp.zeros((2,), jnp.uint32) if seed is None else jnp.asarray(seed, jnp.uint32)
-    batch, query_len, heads, _ = q.shape
-    if batch * heads * query_len * k.shape[1] >= 2**32:
-        raise ValueError(f"flash_attention: {batch}x{heads}x{query_len}x{k.shape[1]} scores; the keep mask indexes "
-                         f"at most 2**32 - 1")
-    if key_mask is None:
-        key_mask = jnp.ones(k.shape[:2], bool)
+    key_mask, seed = _dropout_arguments("flash_attention", q, k, key_mask, seed, rate)
     return _flash(q, k, v, key_mask, seed, float(rate), int(block_q), int(block_k), bool(interpret))
 
 
-def _flash_setup(q, k, key_mask, block_q, block_k):
+def _flash_layout(q, k, key_mask, rate, block_q, block_k):
+    """Padded lengths, the (B, K_pad) float32 key bias and the kernels' static parameters."""
     query_len, key_len = q.shape[1], k.shape[1]
     q_pad, k_pad = _round_up(query_len, block_q), _round_up(key_len, block_k)
-    bias = jnp.where(key_mask, 0.0, _MASKED).astype(jnp.float32)
-    bias = jnp.pad(bias, ((0, 0), (0, k_pad - key_len)), constant_values=_MASKED)
-    pad = lambda x, n: jnp.pad(x, ((0, 0), (0, n - x.shape[1]), (0, 0), (0, 0)))
-    static = dict(rate=None, query_len=query_len, key_len=key_len, num_heads=q.shape[2])
-    return q_pad, k_pad, bias, pad, static
+    bias = jnp.pad(jnp.where(key_mask, 0.0, _MASKED).astype(jnp.float32), ((0, 0), (0, k_pad - key_len)),
+                   constant_values=_MASKED)
+    static = dict(rate=rate, block_q=block_q, block_k=block_k, num_q_blocks=q_pad // block_q,
+                  num_k_blocks=k_pad // block_k, query_len=query_len, key_len=key_len, num_heads=q.shape[2])
+    return q_pad, k_pad, bias, static
+
+
+def _pad_length(x, length):
+    """(B, L, H, D) zero-padded along L to ``length``."""
+    return jnp.pad(x, ((0, 0), (0, length - x.shape[1]), (0, 0), (0, 0)))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
@@ -338,38 +350,35 @@ def _flash(q, k, v, key_mask, seed, rate, block_q, block_k, interpret):
 
 
 def _flash_fwd(q, k, v, key_mask, seed, rate, block_q, block_k, interpret):
-    q_pad, k_pad, bias, pad, static = _flash_setup(q, k, key_mask, block_q, block_k)
-    static.update(rate=rate, block_q=block_q, block_k=block_k, num_k_blocks=k_pad // block_k)
+    q_pad, k_pad, bias, static = _flash_layout(q, k, key_mask, rate, block_q, block_k)
     batch, _, heads, dim = q.shape
-    qp, kp, vp = pad(q, q_pad), pad(k, k_pad), pad(v, k_pad)
+    padded = (seed, _pad_length(q, q_pad), _pad_length(k, k_pad), _pad_length(v, k_pad), bias)
     out_block = [pl.BlockSpec((None, block_q, None, dim), lambda i, b, h: (b, i, h, 0)),
                  pl.BlockSpec((None, None, block_q), lambda i, b, h: (b, h, i))]
-    out_shapes = [jax.ShapeDtypeStruct(qp.shape, q.dtype), jax.ShapeDtypeStruct((batch, heads, q_pad), jnp.float32)]
-    out, lse = _fused_call(_fwd_kernel, q_pad // block_q, out_shapes, out_block, (seed, qp, kp, vp, bias),
-                           static=static, interpret=interpret, name="jaxact_flash_fwd")
+    out_shapes = [jax.ShapeDtypeStruct(padded[1].shape, q.dtype),
+                  jax.ShapeDtypeStruct((batch, heads, q_pad), jnp.float32)]
+    out, lse = _fused_call(_fwd_kernel, static["num_q_blocks"], out_shapes, out_block, padded, static=static,
+                           interpret=interpret, name="jaxact_flash_fwd")
     out = out[:, :q.shape[1]]
     return out, (q, k, v, key_mask, seed, out, lse)
 
 
 def _flash_bwd(rate, block_q, block_k, interpret, residuals, d_out):
     q, k, v, key_mask, seed, out, lse = residuals
-    q_pad, k_pad, bias, pad, static = _flash_setup(q, k, key_mask, block_q, block_k)
-    static.update(rate=rate, block_q=block_q, block_k=block_k)
+    q_pad, k_pad, bias, static = _flash_layout(q, k, key_mask, rate, block_q, block_k)
     dim = q.shape[3]
     row_dot = jnp.einsum("bqhd,bqhd->bhq", d_out.astype(jnp.float32), out.astype(jnp.float32))
     row_dot = jnp.pad(row_dot, ((0, 0), (0, 0), (0, q_pad - q.shape[1])))
-    args = (seed, pad(q, q_pad), pad(k, k_pad), pad(v, k_pad), bias, pad(d_out.astype(q.dtype), q_pad), lse, row_dot)
+    args = (seed, _pad_length(q, q_pad), _pad_length(k, k_pad), _pad_length(v, k_pad), bias,
+            _pad_length(d_out.astype(q.dtype), q_pad), lse, row_dot)
     kv_block = pl.BlockSpec((None, block_k, None, dim), lambda j, b, h: (b, j, h, 0))
     kv_shape = jax.ShapeDtypeStruct(args[2].shape, k.dtype)
-    d_k, d_v = _fused_call(
-        _dkdv_kernel, k_pad // block_k, [kv_shape, kv_shape], [kv_block, kv_block], args,
-        static=dict(static, num_q_blocks=q_pad // block_q), interpret=interpret, name="jaxact_flash_dkdv")
-    d_q = _fused_call(
-        _dq_kernel, q_pad // block_q, jax.ShapeDtypeStruct(args[1].shape, q.dtype),
-        pl.BlockSpec((None, block_q, None, dim), lambda i, b, h: (b, i, h, 0)), args,
-        static=dict(static, num_k_blocks=k_pad // block_k), interpret=interpret, name="jaxact_flash_dq")
-    key_len, query_len = k.shape[1], q.shape[1]
-    return (d_q[:, :query_len], d_k[:, :key_len].astype(k.dtype), d_v[:, :key_len].astype(v.dtype), None, None)
+    d_k, d_v = _fused_call(_dkdv_kernel, static["num_k_blocks"], [kv_shape, kv_shape], [kv_block, kv_block], args,
+                           static=static, interpret=interpret, name="jaxact_flash_dkdv")
+    d_q = _fused_call(_dq_kernel, static["num_q_blocks"], jax.ShapeDtypeStruct(args[1].shape, q.dtype),
+                      pl.BlockSpec((None, block_q, None, dim), lambda i, b, h: (b, i, h, 0)), args,
+                      static=static, interpret=interpret, name="jaxact_flash_dq")
+    return d_q[:, :q.shape[1]], d_k[:, :k.shape[1]], d_v[:, :k.shape[1]], None, None
 
 
 _flash.defvjp(_flash_fwd, _flash_bwd)

@@ -102,8 +102,9 @@ MAX_GEOM_PAIRS = 8
 
 # Constraint solver (Newton, pyramidal cone). MJX runs every line-search iteration under vmap (a fixed-length scan),
 # so its length is paid on every solver iteration of every world. 8 line-search iterations follow the expert's
-# 10/20 trajectories to < 4 mm (32 episodes, in distribution and position shift, all placed); fewer *solver*
-# iterations (4) made the cube fly off in an earlier pad layout, so those stay at 10.
+# 10/20 trajectories to < 4 mm (32 episodes, in distribution and position shift, all placed). The solver loop
+# itself stops once every world has converged, so a lower cap buys nothing (10 -> 4: same speed on CPU) and 4
+# lets the cube drift up to 46 mm under position shift (benchmarks/sim_fidelity.py); it stays at 10.
 SOLVER_ITERATIONS = 10
 SOLVER_LS_ITERATIONS = 8
 

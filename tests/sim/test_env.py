@@ -66,7 +66,7 @@ def test_scene_has_the_so101_chain_servos_and_objects():
     np.testing.assert_allclose(m.actuator_forcerange[:5], np.tile([-2.94, 2.94], (5, 1)))
     np.testing.assert_allclose(m.actuator_forcerange[5], [-1.47, 1.47])  # LeRobot's 50% gripper torque limit
     assert m.opt.timestep == 0.005 and m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    # 4 solver iterations let the cube fly off the pads; 8 line-search iterations track 20 to < 4 mm
+    # fewer solver iterations buy no speed and drift (sim_fidelity.py); 8 line-search iterations track 20 to < 4 mm
     assert m.opt.iterations >= 10 and m.opt.ls_iterations >= 8
     np.testing.assert_allclose(m.geom("cube").size, [0.0127] * 3)
     assert [m.cam(i).name for i in range(m.ncam)] == ["top", "wrist"]
