@@ -51,8 +51,9 @@ for what in "$@"; do case $what in
              --budget-s 180 --child-timeout-s 170 --dump-dir "$OUT/profile" ;;
   profile-ab) run act_profile timeout 400 python3 benchmarks/act_profile.py --parts new pad_maxpool optax_norm flat_adam \
              --steps 30 --budget-s 300 --child-timeout-s 110 --dump-dir "$OUT/profile" ;;  # same-run A/B of this session's changes
+  predict) run predict_latency timeout 150 python3 benchmarks/predict_latency.py ;;  # cuDNN on/off, host copies vs device-resident
   attn)   run attention timeout 120 python3 benchmarks/attention.py ;;  # fused vs unfused training attention, ~1 min
-  train-unfused) run train_step_unfused timeout 100 python3 benchmarks/train_step.py --dtypes bfloat16 --unfused-attention --no-predict ;;
+  train-unfused) run train_step_unfused timeout 170 python3 benchmarks/train_step.py --dtypes bfloat16 --unfused-attention --no-predict ;;
   train-stems) run train_step timeout 260 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16
                run train_step_direct_stem timeout 100 python3 benchmarks/train_step.py --dtypes bfloat16 --stem direct --no-predict ;;
   tests)  run tests timeout 300 python3 -m pytest -q -x -p no:cacheprovider tests/models tests/sim/test_render.py ;;
