@@ -4,8 +4,9 @@ jitted chunk with the observation already on the device (no host -> device copy,
     python benchmarks/predict_latency.py            # default ACT (bf16 compute), two 480x640 cameras, on the GPU
     python benchmarks/predict_latency.py --tiny     # CPU smoke check
 
-Prints one JSON line per variant, then a summary line. Each variant is a fresh ``Policy`` (a fresh jit), so
-switching ``act._use_cudnn_attention`` retraces. ``cudnn_decisions`` lists what the model's trace asked and the
+Variants: ``default`` (the library's choice; at batch 1 the XLA path, ``act.CUDNN_ATTENTION_MIN_BATCH``),
+``cudnn`` (cuDNN attention wherever its probe accepts the shape) and ``xla`` (never cuDNN). Prints one JSON line
+per variant, then a summary line. Each variant is a fresh ``Policy`` (a fresh jit), so the switch retraces. ``cudnn_decisions`` lists what the model's trace asked and the
 probe answered, per (q shape, k shape, masked): so a timing says which path ran.
 """
 
@@ -65,8 +66,10 @@ def main(argv=None) -> int:
 
     device = jax.local_devices()[0]
     results = {}
-    for variant in ("default", "cudnn_off"):
-        act._use_cudnn_attention = recording if variant == "default" else (lambda q, k, key_mask: False)
+    default_min_batch = act.CUDNN_ATTENTION_MIN_BATCH
+    for variant in ("default", "cudnn", "xla"):
+        act.CUDNN_ATTENTION_MIN_BATCH = 1 if variant == "cudnn" else default_min_batch
+        act._use_cudnn_attention = (lambda q, k, key_mask: False) if variant == "xla" else recording
         decisions.clear()
         policy = act.make_act_policy(config, params, constants, norm_stats)
         host = time_ms(lambda: policy.predict_chunk(obs), args.calls)
@@ -74,13 +77,12 @@ def main(argv=None) -> int:
         resident = time_ms(lambda: policy._jit_chunk(policy.params, device_obs).block_until_ready(), args.calls)
         results[variant] = {"host_in_out": host, "device_resident": resident}
         line = {"benchmark": "predict_latency", "variant": variant, "dtype": args.dtype, **results[variant],
-                "cudnn_decisions": dict(decisions) if variant == "default" else "forced off",
+                "cudnn_decisions": dict(decisions) if variant != "xla" else "forced off",
                 "device": device.device_kind, "jax": jax.__version__, "tiny": args.tiny}
         print(json.dumps(line), flush=True)
-    act._use_cudnn_attention = use_cudnn
+    act._use_cudnn_attention, act.CUDNN_ATTENTION_MIN_BATCH = use_cudnn, default_min_batch
     print(json.dumps({"benchmark": "predict_latency_summary", "device": device.device_kind,
-                      "default_p50_ms": results["default"]["host_in_out"]["p50_ms"],
-                      "cudnn_off_p50_ms": results["cudnn_off"]["host_in_out"]["p50_ms"],
+                      **{f"{variant}_p50_ms": results[variant]["host_in_out"]["p50_ms"] for variant in results},
                       "transfer_ms": results["default"]["host_in_out"]["p50_ms"]
                       - results["default"]["device_resident"]["p50_ms"]}), flush=True)
     return 0

@@ -315,14 +315,21 @@ def _gpu_16bit(x) -> bool:
     return jax.default_backend() == "gpu" and jnp.dtype(x.dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
 
 
+# Batches below this keep the XLA path in inference: at batch 1 it was faster (H100, 2026-12-13, same run,
+# benchmarks/predict_latency.py: predict_chunk p50 2.50 ms XLA vs 2.85 ms cuDNN); large batches (batched sim
+# evaluation) would otherwise materialise (B, H, L, L) scores.
+CUDNN_ATTENTION_MIN_BATCH = 2
+
+
 def _use_cudnn_attention(q, k, key_mask) -> bool:
-    """cuDNN flash attention applies to these (B, L, H, hd) q / k: a GPU backend, 16-bit compute, hd a multiple
-    of 8 up to 128, and cuDNN compiles and runs this shape (probed once per shape).
+    """cuDNN flash attention applies to these (B, L, H, hd) q / k: a GPU backend, 16-bit compute, a batch of at
+    least ``CUDNN_ATTENTION_MIN_BATCH``, hd a multiple of 8 up to 128, and cuDNN compiles and runs this shape
+    (probed once per shape).
 
     float32 (the LeRobot parity mode) and CPU keep the explicit softmax(q k^T) v path.
     """
     head_dim = q.shape[-1]
-    return (_gpu_16bit(q) and head_dim % 8 == 0 and head_dim <= 128
+    return (_gpu_16bit(q) and q.shape[0] >= CUDNN_ATTENTION_MIN_BATCH and head_dim % 8 == 0 and head_dim <= 128
             and _cudnn_attention_runs(jnp.dtype(q.dtype).name, tuple(q.shape), tuple(k.shape), key_mask is not None))
 
 
@@ -357,14 +364,19 @@ def _cudnn_attention_runs(dtype_name: str, q_shape: tuple, k_shape: tuple, maske
 # Training attention with probability dropout runs as fused Pallas kernels (attention.flash_attention) on a GPU
 # in 16-bit compute when they compile and agree with the unfused path on this shape; False keeps the unfused one.
 FUSED_ATTENTION = True
+# Shorter query sequences keep the unfused path: fused forward + backward was 2.18x faster at ACT's encoder
+# self-attention (602 x 602) but 1.5-7 % slower at the 100- and 102-query shapes of the decoder and the VAE
+# encoder (H100, 2026-12-13, benchmarks/attention.py, same run).
+FUSED_ATTENTION_MIN_QUERIES = 256
 
 
 def _use_fused_attention(q, k, key_mask, rate: float) -> bool:
     """Fused training attention applies: allowed here (not a step sharded over several devices), GPU backend,
-    16-bit q, head dim a power of two in [16, 128], and the kernels compile and match :func:`attention.attention`
-    on this shape (probed once per shape)."""
+    16-bit q, at least ``FUSED_ATTENTION_MIN_QUERIES`` queries, head dim a power of two in [16, 128], and the
+    kernels compile and match :func:`attention.attention` on this shape (probed once per shape)."""
     head_dim = q.shape[-1]
     return (FUSED_ATTENTION and attention.fused_kernels_allowed() and _gpu_16bit(q)
+            and q.shape[1] >= FUSED_ATTENTION_MIN_QUERIES
             and 16 <= head_dim <= 128 and head_dim & (head_dim - 1) == 0
             and _fused_attention_matches(jnp.dtype(q.dtype).name, tuple(q.shape), tuple(k.shape),
                                          key_mask is not None, float(rate)))

@@ -223,6 +223,17 @@ def test_policy_from_config_and_its_save_load(tiny, tmp_path):
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(loaded.params), jax.device_get(policy.params))
 
 
+def test_inference_at_batch_one_keeps_the_xla_attention_path(monkeypatch):
+    """cuDNN attention is for batches of at least CUDNN_ATTENTION_MIN_BATCH; a robot's batch-1 predict_chunk
+    keeps the XLA path, measured faster there."""
+    monkeypatch.setattr(act, "_gpu_16bit", lambda x: True)  # as on a GPU in bf16
+    monkeypatch.setattr(act, "_cudnn_attention_runs", lambda *shape: True)
+    one = jnp.zeros((1, 12, 2, 8), jnp.bfloat16)
+    many = jnp.zeros((act.CUDNN_ATTENTION_MIN_BATCH, 12, 2, 8), jnp.bfloat16)
+    assert not act._use_cudnn_attention(one, one, None)
+    assert act._use_cudnn_attention(many, many, None)
+
+
 def test_fused_attention_probe_runs_when_called_inside_a_jit_trace():
     """MultiheadAttention asks the probe while its caller is being traced; the probe must still compile and run
     its own inputs then (not stage them into the caller and fail on a tracer), and a refusal means False."""

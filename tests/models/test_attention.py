@@ -133,6 +133,19 @@ def test_act_takes_the_fused_path_only_where_it_compiles_and_matches():
     assert act.FUSED_ATTENTION_PROBES["bfloat16 q[2, 24, 2, 12] k[2, 20, 2, 16] masked=False rate=0.1"] != "matches"
 
 
+def test_act_keeps_short_query_sequences_on_the_unfused_path(monkeypatch):
+    """Where the measured fused kernels lose (the decoder's and VAE encoder's ~100 queries), ACT keeps the unfused
+    path even on a GPU whose probe would accept the shape."""
+    from jaxact.models import act
+
+    monkeypatch.setattr(act, "_gpu_16bit", lambda x: True)  # as on a GPU in bf16
+    monkeypatch.setattr(act, "_fused_attention_matches", lambda *shape: True)
+    encoder = jnp.zeros((2, act.FUSED_ATTENTION_MIN_QUERIES, 2, 16), jnp.bfloat16)
+    decoder = jnp.zeros((2, 100, 2, 16), jnp.bfloat16)
+    assert act._use_fused_attention(encoder, encoder, None, 0.1)
+    assert not act._use_fused_attention(decoder, encoder, None, 0.1)
+
+
 def test_a_step_sharded_over_several_devices_turns_the_fused_kernels_off():
     from jaxact.models.attention import allow_fused_kernels, fused_kernels_allowed
 
