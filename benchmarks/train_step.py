@@ -11,7 +11,8 @@ Prints one JSON line. For each jaxact dtype: train steps/s (after warm-up, ``blo
 state), peak device memory (``device.memory_stats()``), model FLOPs per step from the compiled step's
 ``cost_analysis()``, MFU = FLOPs x steps/s / the card's peak (dense bf16 tensor-core peak for bf16; TF32 peak for
 fp32, which XLA and LeRobot's default TF32 use on Ampere/Hopper), and ``predict_chunk`` latency at batch 1
-(p50/p90, host numpy in -> host numpy out, as a robot loop calls it). The jaxact step is
+(p50/p90, host numpy in -> host numpy out, as a robot loop calls it; and p50 with the observation already on
+the device, which leaves out the host work and the copies). The jaxact step is
 ``jaxact.models.train.make_train_step`` (LeRobot's optimizer preset: clip 10 + AdamW 1e-5, wd 1e-4) over
 ``--devices`` GPUs (data parallel; global batch = batch x devices). LeRobot's step is ``lerobot-train``'s
 update: forward (with its ``.item()`` loss reads), backward, ``clip_grad_norm_(10)``, AdamW step, zero_grad,
@@ -168,6 +169,8 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -
 
 
 def bench_predict(args, cfg, params, constants, norm_stats) -> dict:
+    import jax
+
     from jaxact.models import act
 
     policy = act.make_act_policy(cfg, params, constants, norm_stats)
@@ -181,8 +184,18 @@ def bench_predict(args, cfg, params, constants, norm_stats) -> dict:
         policy.predict_chunk(obs)  # numpy out: includes the device -> host copy
         latencies.append(time.perf_counter() - start)
     latencies_ms = 1e3 * np.asarray(latencies)
+    # The same jitted chunk on an observation already on the device: the gap to the figure above is the host
+    # work and the copies (two camera frames in, the chunk out).
+    device_obs = jax.device_put(policy._model_inputs(obs))
+    resident = []
+    for _ in range(args.predict_calls):
+        start = time.perf_counter()
+        policy._jit_chunk(policy.params, device_obs).block_until_ready()
+        resident.append(time.perf_counter() - start)
+    resident_ms = 1e3 * np.asarray(resident)
     return {"predict_chunk_b1_ms_p50": float(np.percentile(latencies_ms, 50)),
-            "predict_chunk_b1_ms_p90": float(np.percentile(latencies_ms, 90))}
+            "predict_chunk_b1_ms_p90": float(np.percentile(latencies_ms, 90)),
+            "predict_chunk_b1_device_resident_ms_p50": float(np.percentile(resident_ms, 50))}
 
 
 # The --tiny model, as ACTConfig overrides shared by the jaxact and the LeRobot side (both default otherwise).
