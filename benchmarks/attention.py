@@ -3,10 +3,12 @@ XLA path, forward + backward, one JSON line per shape.
 
     python3 benchmarks/attention.py            # GPU: ACT default, batch 8, 2 x 480x640 (602 encoder tokens), bf16
     python3 benchmarks/attention.py --tiny     # CPU smoke check (Pallas interpreter, tiny shapes)
+    python3 benchmarks/attention.py --shapes encoder_self --blocks 64x64 128x64 64x128 128x128   # block sweep
 
 Each line: ms per forward + backward for both paths (median of ``--repeats`` timed loops of ``--steps`` calls,
 after a compile-and-warm-up call), the ratio, what the fused path's probe found and the largest gradient
-difference between the two paths.
+difference between the two paths. With several ``--blocks`` (block_q x block_k), the fused path is timed at each
+(``fused_ms_by_block``); ``fused_ms`` stays the first (the library's default is 64x64).
 """
 
 from __future__ import annotations
@@ -34,7 +36,17 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--dtype", default="bfloat16")
     parser.add_argument("--tiny", action="store_true")
+    parser.add_argument("--shapes", nargs="+", choices=[shape[0] for shape in ACT_SHAPES],
+                        help="only these ACT shapes (default: all)")
+    parser.add_argument("--blocks", nargs="+", default=["64x64"], metavar="QxK",
+                        help="fused block sizes block_q x block_k to time, powers of two >= 16 (default 64x64)")
     args = parser.parse_args(argv)
+    try:
+        blocks = [tuple(int(n) for n in b.lower().split("x")) for b in args.blocks]
+        assert all(len(b) == 2 and b[0] >= 16 and b[1] >= 16 and not b[0] & (b[0] - 1) and not b[1] & (b[1] - 1)
+                   for b in blocks)
+    except (ValueError, AssertionError):
+        parser.error(f"--blocks: expected QxK with powers of two >= 16 (e.g. 128x64), got {args.blocks}")
 
     import jax
     import jax.numpy as jnp
@@ -42,9 +54,10 @@ def main(argv=None) -> int:
     from jaxact.models import act, attention
 
     interpret = args.tiny or jax.default_backend() != "gpu"
-    shapes = (("tiny", 24, 20, True),) if args.tiny else ACT_SHAPES
+    shapes = (("tiny", 24, 20, True),) if args.tiny else [s for s in ACT_SHAPES if not args.shapes or s[0] in args.shapes]
     if args.tiny:
         args.batch, args.heads, args.head_dim, args.steps, args.repeats = 2, 2, 16, 2, 1
+        blocks = [(min(q, 32), min(k, 32)) for q, k in blocks]  # tiny sequences: blocks of at most 32
     dtype = jnp.dtype(args.dtype)
     rng = np.random.default_rng(0)
     for name, query_len, key_len, masked in shapes:
@@ -60,8 +73,11 @@ def main(argv=None) -> int:
                 "dtype": dtype.name, "layers_per_step": args.layers, "device": jax.devices()[0].device_kind,
                 "jax": jax.__version__, "fused_probe": probe, "probes": dict(act.FUSED_ATTENTION_PROBES)}
         grads = {}
-        for path, fn in (("unfused", attention.attention),
-                         ("fused", functools.partial(attention.flash_attention, interpret=interpret))):
+        paths = [("unfused", attention.attention)] + [
+            ("fused" if i == 0 else f"fused_{bq}x{bk}",
+             functools.partial(attention.flash_attention, block_q=bq, block_k=bk, interpret=interpret))
+            for i, (bq, bk) in enumerate(dict.fromkeys(blocks))]
+        for path, fn in paths:
             def step(q, k, v, seed, fn=fn):
                 def loss(q, k, v):
                     return jnp.sum(fn(q, k, v, key_mask, seed, 0.1).astype(jnp.float32) * cotangent)
@@ -88,6 +104,10 @@ def main(argv=None) -> int:
                 line[f"{path}_compile_s"] = compile_s
             except Exception as err:  # noqa: BLE001 - report and go on to the next path
                 line[f"{path}_error"] = f"{type(err).__name__}: {err}"[:600]
+        if len(paths) > 2:
+            first = f"{blocks[0][0]}x{blocks[0][1]}"
+            line["fused_ms_by_block"] = {first: line.get("fused_ms"), **{
+                name[len("fused_"):]: line.get(f"{name}_ms") for name, _ in paths[2:]}}
         if "fused_ms" in line and "unfused_ms" in line:
             line["unfused_over_fused"] = line["unfused_ms"] / line["fused_ms"]
             line["max_grad_diff"] = max(float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32))))
