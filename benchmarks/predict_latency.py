@@ -16,26 +16,13 @@ import argparse
 import dataclasses
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from train_step import benchmark_config, make_batch  # noqa: E402  (benchmarks/ is on sys.path when run)
-
-
-def time_ms(fn, calls: int) -> dict:
-    for _ in range(5):
-        fn()
-    latencies = []
-    for _ in range(calls):
-        start = time.perf_counter()
-        fn()
-        latencies.append(time.perf_counter() - start)
-    ms = 1e3 * np.asarray(latencies)
-    return {"p50_ms": float(np.percentile(ms, 50)), "p90_ms": float(np.percentile(ms, 90))}
+from train_step import benchmark_config, make_batch, predict_latencies  # noqa: E402  (benchmarks/ is on sys.path when run)
 
 
 def main(argv=None) -> int:
@@ -72,10 +59,7 @@ def main(argv=None) -> int:
         act._use_cudnn_attention = (lambda q, k, key_mask: False) if variant == "xla" else recording
         decisions.clear()
         policy = act.make_act_policy(config, params, constants, norm_stats)
-        host = time_ms(lambda: policy.predict_chunk(obs), args.calls)
-        device_obs = jax.device_put(policy._model_inputs(obs))
-        resident = time_ms(lambda: policy._jit_chunk(policy.params, device_obs).block_until_ready(), args.calls)
-        results[variant] = {"host_in_out": host, "device_resident": resident}
+        results[variant] = predict_latencies(policy, obs, args.calls)
         line = {"benchmark": "predict_latency", "variant": variant, "dtype": args.dtype, **results[variant],
                 "cudnn_decisions": dict(decisions) if variant != "xla" else "forced off",
                 "device": device.device_kind, "jax": jax.__version__, "tiny": args.tiny}

@@ -168,34 +168,40 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -
     return result
 
 
-def bench_predict(args, cfg, params, constants, norm_stats) -> dict:
+def latency_ms(fn, calls: int, warmup: int = 5) -> dict:
+    """p50 / p90 wall ms of ``fn()`` over ``calls`` calls after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    latencies = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        fn()
+        latencies.append(time.perf_counter() - start)
+    ms = 1e3 * np.asarray(latencies)
+    return {"p50_ms": float(np.percentile(ms, 50)), "p90_ms": float(np.percentile(ms, 90))}
+
+
+def predict_latencies(policy, obs: dict, calls: int) -> dict:
+    """``predict_chunk`` as a robot loop calls it (host numpy in, host numpy out), and the same jitted chunk on an
+    observation already on the device: the gap is the host work and the copies (camera frames in, chunk out)."""
     import jax
 
+    device_obs = jax.device_put(policy._model_inputs(obs))
+    return {"host_in_out": latency_ms(lambda: policy.predict_chunk(obs), calls),
+            "device_resident": latency_ms(
+                lambda: policy._jit_chunk(policy.params, device_obs).block_until_ready(), calls)}
+
+
+def bench_predict(args, cfg, params, constants, norm_stats) -> dict:
     from jaxact.models import act
 
     policy = act.make_act_policy(cfg, params, constants, norm_stats)
     rng = np.random.default_rng(1)
     obs = {k: v for k, v in make_batch(rng, cfg, 1, args.image_size).items() if k.startswith("observation.")}
-    for _ in range(5):
-        policy.predict_chunk(obs)
-    latencies = []
-    for _ in range(args.predict_calls):
-        start = time.perf_counter()
-        policy.predict_chunk(obs)  # numpy out: includes the device -> host copy
-        latencies.append(time.perf_counter() - start)
-    latencies_ms = 1e3 * np.asarray(latencies)
-    # The same jitted chunk on an observation already on the device: the gap to the figure above is the host
-    # work and the copies (two camera frames in, the chunk out).
-    device_obs = jax.device_put(policy._model_inputs(obs))
-    resident = []
-    for _ in range(args.predict_calls):
-        start = time.perf_counter()
-        policy._jit_chunk(policy.params, device_obs).block_until_ready()
-        resident.append(time.perf_counter() - start)
-    resident_ms = 1e3 * np.asarray(resident)
-    return {"predict_chunk_b1_ms_p50": float(np.percentile(latencies_ms, 50)),
-            "predict_chunk_b1_ms_p90": float(np.percentile(latencies_ms, 90)),
-            "predict_chunk_b1_device_resident_ms_p50": float(np.percentile(resident_ms, 50))}
+    latencies = predict_latencies(policy, obs, args.predict_calls)
+    return {"predict_chunk_b1_ms_p50": latencies["host_in_out"]["p50_ms"],
+            "predict_chunk_b1_ms_p90": latencies["host_in_out"]["p90_ms"],
+            "predict_chunk_b1_device_resident_ms_p50": latencies["device_resident"]["p50_ms"]}
 
 
 # The --tiny model, as ACTConfig overrides shared by the jaxact and the LeRobot side (both default otherwise).
