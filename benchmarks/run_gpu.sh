@@ -7,6 +7,10 @@ set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
+# A persistent compilation cache on the machine (not under $OUT): a program compiled by one benchmark (the train
+# step takes 64-86 s) is reused by the next one in this call or in a later call while the machine stays warm.
+# A cache hit shows as a short compile_s: quote compile times only from a first compile.
+export JAX_COMPILATION_CACHE_DIR=/tmp/jax_compilation_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 site=/tmp/site
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target $site .whl/*.whl || exit 1
 [ -f .whl/av-18.1.1.tar.xz ] && tar -xJf .whl/av-18.1.1.tar.xz -C $site
