@@ -3,12 +3,13 @@ XLA path, forward + backward, one JSON line per shape.
 
     python3 benchmarks/attention.py            # GPU: ACT default, batch 8, 2 x 480x640 (602 encoder tokens), bf16
     python3 benchmarks/attention.py --tiny     # CPU smoke check (Pallas interpreter, tiny shapes)
-    python3 benchmarks/attention.py --shapes encoder_self --blocks 64x64 128x64 64x128 128x128   # block sweep
+    python3 benchmarks/attention.py --shapes encoder_self --blocks 64x64 128x64 64x64x8x3   # launch sweep
 
 Each line: ms per forward + backward for both paths (median of ``--repeats`` timed loops of ``--steps`` calls,
 after a compile-and-warm-up call), the ratio, what the fused path's probe found and the largest gradient
-difference between the two paths. With several ``--blocks`` (block_q x block_k), the fused path is timed at each
-(``fused_ms_by_block``); ``fused_ms`` stays the first (the library's default is 64x64).
+difference between the two paths. With several ``--blocks`` (block_q x block_k, optionally x num_warps x
+num_stages; the library's default is 64x64x4x2), the fused path is timed at each (``fused_ms_by_block``);
+``fused_ms`` stays the first.
 """
 
 from __future__ import annotations
@@ -38,15 +39,18 @@ def main(argv=None) -> int:
     parser.add_argument("--tiny", action="store_true")
     parser.add_argument("--shapes", nargs="+", choices=[shape[0] for shape in ACT_SHAPES],
                         help="only these ACT shapes (default: all)")
-    parser.add_argument("--blocks", nargs="+", default=["64x64"], metavar="QxK",
-                        help="fused block sizes block_q x block_k to time, powers of two >= 16 (default 64x64)")
+    parser.add_argument("--blocks", nargs="+", default=["64x64"], metavar="QxK[xWxS]",
+                        help="fused launches to time: block_q x block_k (powers of two >= 16), optionally "
+                             "x num_warps x num_stages (default 64x64, i.e. 64x64x4x2)")
     args = parser.parse_args(argv)
     try:
         blocks = [tuple(int(n) for n in b.lower().split("x")) for b in args.blocks]
-        assert all(len(b) == 2 and b[0] >= 16 and b[1] >= 16 and not b[0] & (b[0] - 1) and not b[1] & (b[1] - 1)
-                   for b in blocks)
+        assert all(len(b) in (2, 4) and min(b) >= 1 and b[0] >= 16 and b[1] >= 16
+                   and not b[0] & (b[0] - 1) and not b[1] & (b[1] - 1) for b in blocks)
+        blocks = [b if len(b) == 4 else (*b, 4, 2) for b in blocks]
     except (ValueError, AssertionError):
-        parser.error(f"--blocks: expected QxK with powers of two >= 16 (e.g. 128x64), got {args.blocks}")
+        parser.error(f"--blocks: expected QxK or QxKxWARPSxSTAGES, block sizes powers of two >= 16 "
+                     f"(e.g. 128x64 or 64x64x8x3), got {args.blocks}")
 
     import jax
     import jax.numpy as jnp
@@ -57,7 +61,7 @@ def main(argv=None) -> int:
     shapes = (("tiny", 24, 20, True),) if args.tiny else [s for s in ACT_SHAPES if not args.shapes or s[0] in args.shapes]
     if args.tiny:
         args.batch, args.heads, args.head_dim, args.steps, args.repeats = 2, 2, 16, 2, 1
-        blocks = [(min(q, 32), min(k, 32)) for q, k in blocks]  # tiny sequences: blocks of at most 32
+        blocks = [(min(q, 32), min(k, 32), w, st) for q, k, w, st in blocks]  # tiny sequences: blocks <= 32
     dtype = jnp.dtype(args.dtype)
     rng = np.random.default_rng(0)
     for name, query_len, key_len, masked in shapes:
@@ -74,9 +78,10 @@ def main(argv=None) -> int:
                 "jax": jax.__version__, "fused_probe": probe, "probes": dict(act.FUSED_ATTENTION_PROBES)}
         grads = {}
         paths = [("unfused", attention.attention)] + [
-            ("fused" if i == 0 else f"fused_{bq}x{bk}",
-             functools.partial(attention.flash_attention, block_q=bq, block_k=bk, interpret=interpret))
-            for i, (bq, bk) in enumerate(dict.fromkeys(blocks))]
+            ("fused" if i == 0 else f"fused_{bq}x{bk}x{w}x{st}",
+             functools.partial(attention.flash_attention, block_q=bq, block_k=bk, num_warps=w, num_stages=st,
+                               interpret=interpret))
+            for i, (bq, bk, w, st) in enumerate(dict.fromkeys(blocks))]
         for path, fn in paths:
             def step(q, k, v, seed, fn=fn):
                 def loss(q, k, v):
@@ -105,7 +110,7 @@ def main(argv=None) -> int:
             except Exception as err:  # noqa: BLE001 - report and go on to the next path
                 line[f"{path}_error"] = f"{type(err).__name__}: {err}"[:600]
         if len(paths) > 2:
-            first = f"{blocks[0][0]}x{blocks[0][1]}"
+            first = "x".join(str(n) for n in blocks[0])
             line["fused_ms_by_block"] = {first: line.get("fused_ms"), **{
                 name[len("fused_"):]: line.get(f"{name}_ms") for name, _ in paths[2:]}}
         if "fused_ms" in line and "unfused_ms" in line:

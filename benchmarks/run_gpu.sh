@@ -59,7 +59,7 @@ for what in "$@"; do case $what in
              --steps 30 --budget-s 200 --child-timeout-s 190 --dump-dir "$OUT/profile_ab2" ;;
   predict) run predict_latency timeout 150 python3 benchmarks/predict_latency.py ;;  # cuDNN on/off, host copies vs device-resident
   attn)   run attention timeout 120 python3 benchmarks/attention.py ;;  # fused vs unfused training attention, ~1 min
-  attn-blocks) run attention_blocks timeout 120 python3 benchmarks/attention.py --shapes encoder_self --blocks 64x64 128x64 64x128 128x128 32x64 ;;  # the fused kernels' block sizes, ~40 s
+  attn-blocks) run attention_blocks timeout 120 python3 benchmarks/attention.py --shapes encoder_self --blocks 64x64 128x64 64x128 128x128 32x64 64x64x8x2 64x64x4x3 128x64x8x3 ;;  # the fused kernels' launches, ~60 s
   train-unfused) run train_step_unfused timeout 170 python3 benchmarks/train_step.py --dtypes bfloat16 --unfused-attention --no-predict ;;
   train-stems) run train_step timeout 260 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16
                run train_step_direct_stem timeout 100 python3 benchmarks/train_step.py --dtypes bfloat16 --stem direct --no-predict ;;

@@ -305,8 +305,9 @@ def _compiler_params(num_warps, num_stages):
     return params(num_warps=num_warps, num_stages=num_stages)
 
 
-def _fused_call(kernel, grid_len, out_shapes, out_block, args, *, static, interpret, name):
-    """pallas_call over the grid (grid_len, B, H) with q-like (B, L, H, D) inputs whole per (batch, head)."""
+def _fused_call(kernel, grid_len, out_shapes, out_block, args, *, static, launch, interpret, name):
+    """pallas_call over the grid (grid_len, B, H) with q-like (B, L, H, D) inputs whole per (batch, head);
+    ``launch`` = (num_warps, num_stages) for Triton."""
     seed, q, k, v, bias, *rest = args
     whole = lambda x: pl.BlockSpec((None, x.shape[1], None, x.shape[3]), lambda _, b, h: (b, 0, h, 0))
     per_row = lambda x: pl.BlockSpec((None, None, x.shape[2]), lambda _, b, h: (b, h, 0))
@@ -316,16 +317,18 @@ def _fused_call(kernel, grid_len, out_shapes, out_block, args, *, static, interp
     return pl.pallas_call(
         functools.partial(kernel, **static), grid=(grid_len, q.shape[0], q.shape[2]), in_specs=in_specs,
         out_specs=out_block, out_shape=out_shapes, interpret=interpret, name=name,
-        **({} if interpret else {"compiler_params": _compiler_params(4, 2)}))(*args)
+        **({} if interpret else {"compiler_params": _compiler_params(*launch)}))(*args)
 
 
 def flash_attention(q, k, v, key_mask=None, seed=None, rate: float = 0.0, *, block_q: int = 64,
-                    block_k: int = 64, interpret: bool = False):
+                    block_k: int = 64, num_warps: int = 4, num_stages: int = 2, interpret: bool = False):
     """:func:`attention` (same arguments, same keep mask, same result up to float rounding) as fused Pallas
     kernels: memory O(B H L) instead of O(B H Q K). ``interpret`` runs the kernels in Pallas's interpreter (tests
-    on CPU). Block sizes are powers of two >= 16; sequences are padded to them."""
+    on CPU). Block sizes are powers of two >= 16; sequences are padded to them. ``num_warps`` / ``num_stages``:
+    Triton's launch parameters for all three kernels."""
     key_mask, seed = _dropout_arguments("flash_attention", q, k, key_mask, seed, rate)
-    return _flash(q, k, v, key_mask, seed, float(rate), int(block_q), int(block_k), bool(interpret))
+    return _flash(q, k, v, key_mask, seed, float(rate), int(block_q), int(block_k),
+                  (int(num_warps), int(num_stages)), bool(interpret))
 
 
 def _flash_layout(q, k, key_mask, rate, block_q, block_k):
@@ -344,12 +347,12 @@ def _pad_length(x, length):
     return jnp.pad(x, ((0, 0), (0, length - x.shape[1]), (0, 0), (0, 0)))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
-def _flash(q, k, v, key_mask, seed, rate, block_q, block_k, interpret):
-    return _flash_fwd(q, k, v, key_mask, seed, rate, block_q, block_k, interpret)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8, 9))
+def _flash(q, k, v, key_mask, seed, rate, block_q, block_k, launch, interpret):
+    return _flash_fwd(q, k, v, key_mask, seed, rate, block_q, block_k, launch, interpret)[0]
 
 
-def _flash_fwd(q, k, v, key_mask, seed, rate, block_q, block_k, interpret):
+def _flash_fwd(q, k, v, key_mask, seed, rate, block_q, block_k, launch, interpret):
     q_pad, k_pad, bias, static = _flash_layout(q, k, key_mask, rate, block_q, block_k)
     batch, _, heads, dim = q.shape
     padded = (seed, _pad_length(q, q_pad), _pad_length(k, k_pad), _pad_length(v, k_pad), bias)
@@ -358,12 +361,12 @@ def _flash_fwd(q, k, v, key_mask, seed, rate, block_q, block_k, interpret):
     out_shapes = [jax.ShapeDtypeStruct(padded[1].shape, q.dtype),
                   jax.ShapeDtypeStruct((batch, heads, q_pad), jnp.float32)]
     out, lse = _fused_call(_fwd_kernel, static["num_q_blocks"], out_shapes, out_block, padded, static=static,
-                           interpret=interpret, name="jaxact_flash_fwd")
+                           launch=launch, interpret=interpret, name="jaxact_flash_fwd")
     out = out[:, :q.shape[1]]
     return out, (q, k, v, key_mask, seed, out, lse)
 
 
-def _flash_bwd(rate, block_q, block_k, interpret, residuals, d_out):
+def _flash_bwd(rate, block_q, block_k, launch, interpret, residuals, d_out):
     q, k, v, key_mask, seed, out, lse = residuals
     q_pad, k_pad, bias, static = _flash_layout(q, k, key_mask, rate, block_q, block_k)
     dim = q.shape[3]
@@ -374,10 +377,10 @@ def _flash_bwd(rate, block_q, block_k, interpret, residuals, d_out):
     kv_block = pl.BlockSpec((None, block_k, None, dim), lambda j, b, h: (b, j, h, 0))
     kv_shape = jax.ShapeDtypeStruct(args[2].shape, k.dtype)
     d_k, d_v = _fused_call(_dkdv_kernel, static["num_k_blocks"], [kv_shape, kv_shape], [kv_block, kv_block], args,
-                           static=static, interpret=interpret, name="jaxact_flash_dkdv")
+                           static=static, launch=launch, interpret=interpret, name="jaxact_flash_dkdv")
     d_q = _fused_call(_dq_kernel, static["num_q_blocks"], jax.ShapeDtypeStruct(args[1].shape, q.dtype),
                       pl.BlockSpec((None, block_q, None, dim), lambda i, b, h: (b, i, h, 0)), args,
-                      static=static, interpret=interpret, name="jaxact_flash_dq")
+                      static=static, launch=launch, interpret=interpret, name="jaxact_flash_dq")
     return d_q[:, :q.shape[1]], d_k[:, :k.shape[1]], d_v[:, :k.shape[1]], None, None
 
 
