@@ -23,6 +23,8 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
 * ``flat_adam``: ``new`` with each Adam of the optimizer wrapped in ``optax.flatten`` (moments as one flat
   vector per learning-rate group, so the update is a few large kernels instead of one per leaf): what that would
   buy; it changes the checkpointed optimizer-state layout, so it is not the default.
+* ``hashed_dropout``: ``new`` with ``act.HASHED_DROPOUT = True`` (the feed-forward and residual dropouts with
+  the hashed keep mask, recomputed in the backward pass) instead of flax's ``nn.Dropout``: what that would buy.
 * ``no_attn_dropout``: ``new`` without dropout on the attention probabilities (so cuDNN flash attention runs in
   training too): what that would buy; it changes LeRobot's training recipe, so it is not the default.
 * ``xla_attention``: ``new`` with the attention-probability dropout as a stored RngBitGenerator mask on
@@ -57,8 +59,8 @@ REPO = Path(__file__).resolve().parents[1]
 CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
-PARTS = ("new", "unfused_attention", "baseline", "jax_maxpool", "pad_maxpool", "optax_norm", "flat_adam", "no_attn_dropout",
-         "xla_attention", "direct_stem", "parts")
+PARTS = ("new", "unfused_attention", "baseline", "jax_maxpool", "pad_maxpool", "optax_norm", "flat_adam",
+         "hashed_dropout", "no_attn_dropout", "xla_attention", "direct_stem", "parts")
 
 
 def _import_jaxact(root: Path):
@@ -233,6 +235,8 @@ def run_train_step(args, part: str) -> dict:
             return attention.reference_attention(q, k, v, key_mask, keep, rate)
 
         attention.attention = stored_mask_attention
+    if part == "hashed_dropout":
+        act.HASHED_DROPOUT = True
     if part == "no_attn_dropout":
         class NoProbabilityDropout(act.MultiheadAttention):
             def __post_init__(self):

@@ -53,8 +53,8 @@ for what in "$@"; do case $what in
              --budget-s 260 --child-timeout-s 125 --dump-dir "$OUT/profile" ;;
   profile-new) run act_profile timeout 200 python3 benchmarks/act_profile.py --parts new --steps 30 \
              --budget-s 180 --child-timeout-s 170 --dump-dir "$OUT/profile" ;;
-  profile-ab) run act_profile timeout 420 python3 benchmarks/act_profile.py --parts new flat_adam \
-             --steps 30 --budget-s 200 --child-timeout-s 190 --dump-dir "$OUT/profile" ;;  # a part takes ~100 s (64-86 s compile): 110 s timed out every part in run 9
+  profile-ab) run act_profile timeout 420 python3 benchmarks/act_profile.py --parts new flat_adam hashed_dropout \
+             --steps 30 --budget-s 250 --child-timeout-s 190 --dump-dir "$OUT/profile" ;;  # a part takes ~100 s (64-86 s compile): 110 s timed out every part in run 9
   profile-ab2) run act_profile_ab2 timeout 420 python3 benchmarks/act_profile.py --parts pad_maxpool optax_norm \
              --steps 30 --budget-s 200 --child-timeout-s 190 --dump-dir "$OUT/profile_ab2" ;;
   predict) run predict_latency timeout 150 python3 benchmarks/predict_latency.py ;;  # cuDNN on/off, host copies vs device-resident

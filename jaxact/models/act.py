@@ -479,6 +479,30 @@ def _activation(name: str, x):
     return nn.relu(x) if name == "relu" else nn.gelu(x, approximate=False)  # torch's F.gelu is the exact erf form
 
 
+# Candidate, off until measured on a GPU: the feed-forward and residual dropouts with attention's hashed keep mask
+# (attention.hashed_dropout: recomputed in the backward pass, nothing stored, no threefry draw) instead of
+# flax's nn.Dropout. benchmarks/act_profile.py's part "hashed_dropout" times it against the default.
+HASHED_DROPOUT = False
+
+
+class _HashedDropout(nn.Module):
+    """``nn.Dropout``'s interface over :func:`attention.hashed_dropout` (rng stream ``"dropout"``)."""
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x, deterministic: bool):
+        if deterministic or self.rate == 0.0:
+            return x
+        seed = jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32)
+        return attention.hashed_dropout(x, seed, self.rate)
+
+
+def _dropout(rate: float, name: str | None = None) -> nn.Module:
+    """The dropout layer of ACT's feed-forward and residual paths: flax's, or the hashed one (HASHED_DROPOUT)."""
+    return _HashedDropout(rate, name=name) if HASHED_DROPOUT else nn.Dropout(rate, name=name)
+
+
 class FeedForward(nn.Module):
     """linear2(dropout(act(linear1(x))))."""
 
@@ -491,7 +515,7 @@ class FeedForward(nn.Module):
         dtype = c.dtype
         hidden = _dense(c.dim_feedforward, c.dim_model, "linear1", dtype, self.xavier)(x)
         hidden = _activation(c.feedforward_activation, hidden)
-        hidden = nn.Dropout(c.dropout)(hidden, deterministic=deterministic)
+        hidden = _dropout(c.dropout)(hidden, deterministic=deterministic)
         return _dense(c.dim_model, c.dim_feedforward, "linear2", dtype, self.xavier)(hidden)
 
 
@@ -504,7 +528,7 @@ class EncoderLayer(nn.Module):
     @nn.compact
     def __call__(self, x, pos, key_mask=None, deterministic: bool = True):
         c = self.config
-        drop = lambda name: nn.Dropout(c.dropout, name=name)
+        drop = lambda name: _dropout(c.dropout, name)
         attn = MultiheadAttention(c.dim_model, c.n_heads, c.dropout, xavier_out=self.xavier, dtype=c.dtype,
                                   name="self_attn")
         ffn = FeedForward(c, xavier=self.xavier, name="ffn")
@@ -540,7 +564,7 @@ class DecoderLayer(nn.Module):
     @nn.compact
     def __call__(self, x, memory, query_pos, memory_pos, deterministic: bool = True):
         c = self.config
-        drop = lambda name: nn.Dropout(c.dropout, name=name)
+        drop = lambda name: _dropout(c.dropout, name)
         self_attn = MultiheadAttention(c.dim_model, c.n_heads, c.dropout, dtype=c.dtype, name="self_attn")
         cross_attn = MultiheadAttention(c.dim_model, c.n_heads, c.dropout, dtype=c.dtype, name="multihead_attn")
         ffn = FeedForward(c, name="ffn")

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.experimental import pallas as pl
 
-__all__ = ["attention", "dropout_keep_mask", "flash_attention", "reference_attention"]
+__all__ = ["attention", "dropout_keep_mask", "flash_attention", "hashed_dropout", "reference_attention"]
 
 
 def _mix32(x):
@@ -126,6 +126,25 @@ def _dropped(probs, seed, rate):
     if rate == 0.0:
         return probs
     return jnp.where(dropout_keep_mask(seed, probs.shape, rate), probs * (1.0 / (1.0 - rate)), 0.0)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def hashed_dropout(x, seed, rate: float):
+    """Inverted dropout of ``x`` (any shape, < 2**32 elements) with the hashed keep mask of
+    :func:`dropout_keep_mask`: kept elements scaled by 1 / (1 - rate). The backward pass recomputes the mask from
+    the two seed words (uint32 (2,)), so no mask is stored and no random tensor is drawn."""
+    return _dropped(x, seed, rate)
+
+
+def _hashed_dropout_fwd(x, seed, rate):
+    return _dropped(x, seed, rate), seed
+
+
+def _hashed_dropout_bwd(rate, seed, d_out):
+    return _dropped(d_out, seed, rate), None
+
+
+hashed_dropout.defvjp(_hashed_dropout_fwd, _hashed_dropout_bwd)
 
 
 def _attention_fwd(q, k, v, key_mask, seed, rate, has_mask):

@@ -171,6 +171,28 @@ def test_eval_mode_is_deterministic_and_skips_the_vae(tiny):
         act.act_apply(params, constants, config, jnp.zeros((1, 6)), (), train=True)
 
 
+def test_hashed_dropout_switch_changes_only_the_training_draws(tiny, monkeypatch):
+    """act.HASHED_DROPOUT swaps flax's dropout for the hashed one: training losses stay seedable and differ by
+    seed, the eval loss is the same function."""
+    config, params, constants, stats, batch, golden = tiny
+    config = dataclasses.replace(config, dropout=0.1)
+
+    def losses():
+        train_loss = jax.jit(lambda r: act.act_loss(params, batch, r, config, constants=constants,
+                                                    norm_stats=stats, latent_noise=golden["train.epsilon"])[0])
+        eval_loss = act.act_loss(params, batch, jax.random.key(0), config, train=False, constants=constants,
+                                 norm_stats=stats)[0]
+        return [float(train_loss(jax.random.key(i))) for i in (0, 0, 1)], float(eval_loss)
+
+    (flax_a, flax_a2, flax_b), flax_eval = losses()
+    monkeypatch.setattr(act, "HASHED_DROPOUT", True)
+    (hashed_a, hashed_a2, hashed_b), hashed_eval = losses()
+    assert hashed_a == hashed_a2 and hashed_a != hashed_b  # seedable, and the seed matters
+    assert flax_a == flax_a2 and hashed_a != flax_a  # another draw than flax's
+    np.testing.assert_allclose(hashed_eval, flax_eval, rtol=1e-6)
+    np.testing.assert_allclose(hashed_a, flax_a, rtol=0.2)  # same rate: a loss of the same size
+
+
 def test_bfloat16_compute_is_close_to_float32(tiny):
     config, params, constants, stats, batch, golden = tiny
     obs = {k: v for k, v in batch.items() if k.startswith("observation.")}

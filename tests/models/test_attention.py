@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxact.models.attention import attention, dropout_keep_mask, flash_attention, reference_attention
+from jaxact.models.attention import (attention, dropout_keep_mask, flash_attention, hashed_dropout,
+                                     reference_attention)
 
 B, Q, K, H, D = 2, 5, 7, 3, 4
 
@@ -163,3 +164,17 @@ def test_fused_attention_refuses_more_scores_than_the_keep_mask_can_index():
     q = jax.ShapeDtypeStruct((2**12, 2**10, 1, 16), jnp.bfloat16)  # 2**32 scores against as many keys
     with pytest.raises(ValueError, match="2\\*\\*32"):
         jax.eval_shape(lambda q: flash_attention(q, q, q, None, jnp.zeros(2, jnp.uint32), 0.1, interpret=True), q)
+
+
+def test_hashed_dropout_scales_the_kept_elements_and_its_gradient_uses_the_same_mask():
+    x = jnp.asarray(np.random.default_rng(3).normal(size=(4, 50, 64)), jnp.float32)
+    seed = jnp.array([99, 7], jnp.uint32)
+    keep = np.asarray(dropout_keep_mask(seed, x.shape, 0.25))
+    out = hashed_dropout(x, seed, 0.25)
+    np.testing.assert_allclose(out, np.where(keep, np.asarray(x) / 0.75, 0.0), rtol=1e-6)
+    assert 0.72 < keep.mean() < 0.78
+    cotangent = jnp.asarray(np.random.default_rng(4).normal(size=x.shape), jnp.float32)
+    d_x = jax.grad(lambda x: jnp.sum(hashed_dropout(x, seed, 0.25) * cotangent))(x)
+    np.testing.assert_allclose(d_x, np.where(keep, np.asarray(cotangent) / 0.75, 0.0), rtol=1e-6)
+    assert not np.array_equal(np.asarray(hashed_dropout(x, jnp.array([99, 8], jnp.uint32), 0.25)), out)
+    np.testing.assert_array_equal(hashed_dropout(x, seed, 0.0), x)
