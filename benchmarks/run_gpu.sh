@@ -55,7 +55,7 @@ for what in "$@"; do case $what in
              --budget-s 180 --child-timeout-s 170 --dump-dir "$OUT/profile" ;;
   profile-ab) run act_profile timeout 420 python3 benchmarks/act_profile.py --parts new flat_adam hashed_dropout \
              --steps 30 --budget-s 250 --child-timeout-s 190 --dump-dir "$OUT/profile" ;;  # a part takes ~100 s (64-86 s compile): 110 s timed out every part in run 9
-  profile-ab2) run act_profile_ab2 timeout 420 python3 benchmarks/act_profile.py --parts pad_maxpool optax_norm parts \
+  profile-ab2) run act_profile_ab2 timeout 420 python3 benchmarks/act_profile.py --parts flat_params parts pad_maxpool optax_norm \
              --steps 30 --budget-s 250 --child-timeout-s 190 --dump-dir "$OUT/profile_ab2" ;;
   predict) run predict_latency timeout 150 python3 benchmarks/predict_latency.py ;;  # cuDNN on/off, host copies vs device-resident
   attn)   run attention timeout 120 python3 benchmarks/attention.py ;;  # fused vs unfused training attention, ~1 min
