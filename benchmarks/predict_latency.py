@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     act._use_cudnn_attention, act.CUDNN_ATTENTION_MIN_BATCH = use_cudnn, default_min_batch
     print(json.dumps({"benchmark": "predict_latency_summary", "device": device.device_kind,
                       **{f"{variant}_p50_ms": results[variant]["host_in_out"]["p50_ms"] for variant in results},
-                      "transfer_ms": results["default"]["host_in_out"]["p50_ms"]
+                      "host_work_and_copies_ms": results["default"]["host_in_out"]["p50_ms"]
                       - results["default"]["device_resident"]["p50_ms"]}), flush=True)
     return 0
 
