@@ -24,9 +24,9 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   vector per learning-rate group, so the update is a few large kernels instead of one per leaf): what that would
   buy; it changes the checkpointed optimizer-state layout, so it is not the default.
 * ``flat_params``: the same loss and optimizer preset over the params held as one flat fp32 vector per
-  learning-rate group (backbone / default), sliced into the model's tree inside the step: one cast, one clip
-  norm and one Adam update per group instead of per-leaf kernels. A benchmark-only step (the library's train
-  state and checkpoints are per leaf): what a flat parameter layout would buy.
+  learning-rate group (backbone / default), sliced into the model's tree inside the loss, through the library's
+  ``make_train_step``: one cast, one clip norm and one Adam update per group instead of per-leaf kernels. The
+  library's train state and checkpoints stay per leaf: what a flat parameter layout would buy.
 * ``hashed_dropout``: ``new`` with ``act.HASHED_DROPOUT = True`` (the feed-forward and residual dropouts with
   the hashed keep mask, recomputed in the backward pass) instead of flax's ``nn.Dropout``: what that would buy.
 * ``no_attn_dropout``: ``new`` without dropout on the attention probabilities (so cuDNN flash attention runs in
@@ -249,9 +249,12 @@ def run_train_step(args, part: str) -> dict:
 
         act.MultiheadAttention = NoProbabilityDropout
     params, constants = act.init_act(jax.random.key(0), config)
+    loss_fn = train.act_loss_fn(config, norm_stats)
+    if part == "flat_params":
+        params, loss_fn = flat_parameters(train, params, loss_fn)
     train_config = train.TrainConfig.act_study(compute_dtype=args.dtype, batch_size=args.batch)
     optimizer = train.make_optimizer(train_config)
-    step = train.make_train_step(train.act_loss_fn(config, norm_stats), optimizer,
+    step = train.make_train_step(loss_fn, optimizer,
                                  mesh=train.make_mesh(data_parallel=False), compute_dtype=args.dtype)
     state = step.place_state(train.create_train_state({"params": params, "constants": constants}, optimizer, 0))
     batch = step.place_batch(host_batch)
@@ -289,74 +292,32 @@ def run_train_step(args, part: str) -> dict:
     return result
 
 
-def flat_params_step(train, loss_fn, params, constants, optimizer, dtype):
-    """(jitted step over (flat, opt_state, rng, batch), flat, opt_state): ``params`` as one fp32 vector per
-    learning-rate group, unraveled (static slices + reshapes) into the model's tree inside the step."""
+def flat_parameters(train, params, loss_fn):
+    """(params as {group: one fp32 vector} per learning-rate group (backbone / default), ``loss_fn`` over that
+    layout): the loss slices the vectors back into the model's tree (static slices + reshapes) inside the step,
+    so the library's train step casts, clips and updates one vector per group."""
     import jax
     import jax.numpy as jnp
-    import optax
 
     leaves, treedef = jax.tree.flatten(params)
     labels = treedef.flatten_up_to(train.backbone_labels(params))
     groups = {g: [i for i, label in enumerate(labels) if label == g] for g in ("backbone", "default")}
     groups = {g: idx for g, idx in groups.items() if idx}
-
-    def ravel(tree_leaves):
-        return {g: jnp.concatenate([jnp.ravel(tree_leaves[i]).astype(jnp.float32) for i in idx])
-                for g, idx in groups.items()}
+    flat = {g: jnp.concatenate([jnp.ravel(leaves[i]).astype(jnp.float32) for i in idx]) for g, idx in groups.items()}
 
     def unravel(flat):
         out = [None] * len(leaves)
         for g, idx in groups.items():
             offset = 0
             for i in idx:
-                size = leaves[i].size
-                out[i] = flat[g][offset:offset + size].reshape(leaves[i].shape)
-                offset += size
+                out[i] = flat[g][offset:offset + leaves[i].size].reshape(leaves[i].shape)
+                offset += leaves[i].size
         return treedef.unflatten(out)
 
-    constants_c = train._cast_floating(constants, dtype)
+    def flat_loss_fn(variables, batch, rng, train_mode):
+        return loss_fn(dict(variables, params=unravel(variables["params"])), batch, rng, train_mode)
 
-    def step(flat, opt_state, rng, batch):
-        rng, step_rng = jax.random.split(rng)
-
-        def objective(flat):
-            tree = unravel({g: v.astype(dtype) for g, v in flat.items()})
-            loss, metrics = loss_fn({"params": tree, "constants": constants_c}, batch, step_rng, True)
-            return jnp.asarray(loss, jnp.float32), metrics
-
-        (loss, metrics), grads = jax.value_and_grad(objective, has_aux=True)(flat)
-        updates, opt_state = optimizer.update(grads, opt_state, flat)
-        flat = optax.apply_updates(flat, updates)
-        metrics = dict(metrics, loss=loss, grad_norm=train.global_norm(grads), param_norm=train.global_norm(flat))
-        return flat, opt_state, rng, metrics
-
-    flat = ravel(leaves)
-    return jax.jit(step, donate_argnums=(0, 1)), flat, optimizer.init(flat)
-
-
-def run_flat_params(args) -> dict:
-    jax, act, resnet, train, config, norm_stats, host_batch = _setup(args, REPO)
-    import jax.numpy as jnp
-
-    params, constants = act.init_act(jax.random.key(0), config)
-    optimizer = train.make_optimizer(train.TrainConfig.act_study(compute_dtype=args.dtype, batch_size=args.batch))
-    step, flat, opt_state = flat_params_step(train, train.act_loss_fn(config, norm_stats), params, constants,
-                                             optimizer, jnp.dtype(args.dtype))
-    batch = jax.device_put({k: v for k, v in host_batch.items()})
-    rng = jax.random.key(0)
-    start = time.perf_counter()
-    compiled = step.lower(flat, opt_state, rng, batch).compile()
-    compile_s = time.perf_counter() - start
-
-    def one(carry, b):
-        flat, opt_state, rng, _ = compiled(*carry[:3], b)
-        return flat, opt_state, rng, _
-
-    ms, (flat, opt_state, rng, metrics) = _time(one, (flat, opt_state, rng, None), args, batch)
-    return {"part": "flat_params", "train_step_ms": ms, "train_steps_per_s": 1e3 / ms, "compile_s": compile_s,
-            "loss": float(metrics["loss"]), "peak_memory_bytes": _peak_memory(jax),
-            "groups": {g: int(v.size) for g, v in flat.items()}}
+    return flat, flat_loss_fn
 
 
 def run_parts(args) -> dict:
@@ -426,8 +387,7 @@ def main(argv=None) -> int:
         args.image_size = (48, 64) if args.image_size == (480, 640) else args.image_size
         args.batch, args.steps, args.warmup, args.trace_steps = 2, 2, 1, 1
     if args.child:
-        result = (run_parts(args) if args.child == "parts" else run_flat_params(args) if args.child == "flat_params"
-                  else run_train_step(args, args.child))
+        result = run_parts(args) if args.child == "parts" else run_train_step(args, args.child)
         import jax
 
         result.update(device=jax.local_devices()[0].device_kind, jax=jax.__version__, dtype=args.dtype,

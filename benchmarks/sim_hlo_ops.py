@@ -18,13 +18,13 @@ import json
 import re
 
 
-_OPCODE = re.compile(r" = (?:\([^=]*?\)|\S+) ([a-z][\w\-]*)\(")
+OPCODE = re.compile(r" = (?:\([^=]*?\)|\S+) ([a-z][\w\-]*)\(")
 # Instructions that launch nothing: tuple plumbing, constants, parameters, layout-free reshapes.
-_PLUMBING = {"get-tuple-element", "tuple", "constant", "parameter", "bitcast", "while"}
+PLUMBING = {"get-tuple-element", "tuple", "constant", "parameter", "bitcast", "while"}
 
 
-def loop_levels(hlo_text: str) -> list[dict]:
-    """[{computation, instructions, kernel_like, fusions, dots}] from the entry computation down the first while loop of each level."""
+def computations(hlo_text: str) -> tuple[dict[str, list[str]], str]:
+    """The optimised HLO text as ({computation name: its instruction lines}, the entry computation's name)."""
     bodies, entry = {}, None
     for block in re.split(r"\n(?=\S.*\{\n)", hlo_text):
         head, _, rest = block.partition("\n")
@@ -34,12 +34,18 @@ def loop_levels(hlo_text: str) -> list[dict]:
         name = parts[1] if parts[0] == "ENTRY" else parts[0]
         bodies[name] = rest.split("\n")
         entry = name if parts[0] == "ENTRY" else entry
+    return bodies, entry
+
+
+def loop_levels(hlo_text: str) -> list[dict]:
+    """[{computation, instructions, kernel_like, fusions, dots}] from the entry computation down the first while loop of each level."""
+    bodies, entry = computations(hlo_text)
     levels, name = [], entry
     while name is not None:
         lines = bodies[name]
-        opcodes = [m.group(1) for line in lines for m in [_OPCODE.search(line)] if m]
+        opcodes = [m.group(1) for line in lines for m in [OPCODE.search(line)] if m]
         levels.append({"computation": name[:60], "instructions": len(opcodes),
-                       "kernel_like": sum(op not in _PLUMBING for op in opcodes),
+                       "kernel_like": sum(op not in PLUMBING for op in opcodes),
                        "fusions": opcodes.count("fusion"), "dots": opcodes.count("dot")})
         loops = [m.group(1) for line in lines if " while(" in line for m in [re.search(r"body=(%[\w.\-]+)", line)]
                  if m]

@@ -28,25 +28,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from sim_hlo_ops import OPCODE, PLUMBING, computations  # noqa: E402  (benchmarks/ is on sys.path when run)
 from train_step import benchmark_config, benchmark_train_step, make_batch  # noqa: E402
 
-_OPCODE = re.compile(r" = (?:\([^=]*?\)|\S+) ([a-z][\w\-]*)\(")
-_PLUMBING = {"get-tuple-element", "tuple", "constant", "parameter", "bitcast"}
 _MODULES = ("backbone", "vae_encoder", "encoder", "decoder")
-
-
-def computations(hlo_text: str) -> tuple[dict[str, list[str]], str]:
-    """{name: instruction lines}, entry name."""
-    bodies, entry = {}, None
-    for block in re.split(r"\n(?=\S.*\{\n)", hlo_text):
-        head, _, rest = block.partition("\n")
-        parts = head.split()
-        if not parts:
-            continue
-        name = parts[1] if parts[0] == "ENTRY" else parts[0]
-        bodies[name] = rest.split("\n")
-        entry = name if parts[0] == "ENTRY" else entry
-    return bodies, entry
 
 
 def bucket(op_name: str) -> str:
@@ -64,8 +49,8 @@ def count_ops(hlo_text: str) -> dict:
     bodies, entry = computations(hlo_text)
     buckets, opcodes = collections.Counter(), collections.Counter()
     for line in bodies[entry]:
-        match = _OPCODE.search(line)
-        if not match or match.group(1) in _PLUMBING:
+        match = OPCODE.search(line)
+        if not match or match.group(1) in PLUMBING:
             continue
         opcodes[match.group(1)] += 1
         name = re.search(r'op_name="([^"]*)"', line)

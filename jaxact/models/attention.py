@@ -60,7 +60,7 @@ def dropout_keep_mask(seed: jax.Array, shape: tuple[int, ...], rate: float) -> j
 def _check_indexable(size: int, caller: str) -> None:
     """The keep mask hashes a uint32 flat index: more elements would wrap it."""
     if size >= 2**32:
-        raise ValueError(f"{caller}: {size} attention probabilities; the keep mask indexes at most 2**32 - 1")
+        raise ValueError(f"{caller}: {size} elements to mask; the keep mask indexes at most 2**32 - 1")
 
 
 def _keep_threshold(rate: float):
