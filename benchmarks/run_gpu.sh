@@ -57,6 +57,8 @@ for what in "$@"; do case $what in
              --steps 30 --budget-s 250 --child-timeout-s 190 --dump-dir "$OUT/profile" ;;  # a part takes ~100 s (64-86 s compile): 110 s timed out every part in run 9
   profile-ab2) run act_profile_ab2 timeout 420 python3 benchmarks/act_profile.py --parts flat_params parts pad_maxpool optax_norm \
              --steps 30 --budget-s 250 --child-timeout-s 190 --dump-dir "$OUT/profile_ab2" ;;
+  profile-flat) run act_profile_flat timeout 540 python3 benchmarks/act_profile.py --parts new flat_params hashed_dropout flat_adam \
+             --steps 30 --budget-s 440 --child-timeout-s 150 --dump-dir "$OUT/profile_flat" ;;  # the per-leaf-kernel question in one call: ~105 s a part on an H200
   predict) run predict_latency timeout 150 python3 benchmarks/predict_latency.py ;;  # cuDNN on/off, host copies vs device-resident
   attn)   run attention timeout 120 python3 benchmarks/attention.py ;;  # fused vs unfused training attention, ~1 min
   attn-blocks) run attention_blocks timeout 120 python3 benchmarks/attention.py --shapes encoder_self --blocks 64x64 128x64 64x128 128x128 32x64 64x64x8x2 64x64x4x3 128x64x8x3 ;;  # the fused kernels' launches, ~60 s
