@@ -59,6 +59,10 @@ for what in "$@"; do case $what in
              --steps 30 --budget-s 250 --child-timeout-s 190 --dump-dir "$OUT/profile_ab2" ;;
   profile-flat) run act_profile_flat timeout 540 python3 benchmarks/act_profile.py --parts new flat_params hashed_dropout flat_adam \
              --steps 30 --budget-s 440 --child-timeout-s 150 --dump-dir "$OUT/profile_flat" ;;  # the per-leaf-kernel question in one call: ~105 s a part on an H200
+  profile-rest)  # act_profile parts in whatever is left of a 560 s call (a part takes ~105 s: compile 64-86 s, 30 steps, trace)
+    left=$((560 - SECONDS))
+    if [ $left -gt 170 ]; then run act_profile_rest timeout $left python3 benchmarks/act_profile.py --parts new hashed_dropout flat_params \
+             --steps 30 --budget-s $((left - 165)) --child-timeout-s 155 --dump-dir "$OUT/profile_rest"; fi ;;
   predict) run predict_latency timeout 150 python3 benchmarks/predict_latency.py ;;  # cuDNN on/off, host copies vs device-resident
   attn)   run attention timeout 120 python3 benchmarks/attention.py ;;  # fused vs unfused training attention, ~1 min
   attn-blocks) run attention_blocks timeout 120 python3 benchmarks/attention.py --shapes encoder_self --blocks 64x64 128x64 64x128 128x128 32x64 64x64x8x2 64x64x4x3 128x64x8x3 ;;  # the fused kernels' launches, ~60 s
