@@ -43,14 +43,18 @@ def main(argv=None) -> int:
                         help="fused launches to time: block_q x block_k (powers of two >= 16), optionally "
                              "x num_warps x num_stages (default 64x64, i.e. 64x64x4x2)")
     args = parser.parse_args(argv)
+    def valid(b):
+        return (len(b) in (2, 4) and min(b) >= 1 and b[0] >= 16 and b[1] >= 16
+                and not b[0] & (b[0] - 1) and not b[1] & (b[1] - 1))
+
     try:
         blocks = [tuple(int(n) for n in b.lower().split("x")) for b in args.blocks]
-        assert all(len(b) in (2, 4) and min(b) >= 1 and b[0] >= 16 and b[1] >= 16
-                   and not b[0] & (b[0] - 1) and not b[1] & (b[1] - 1) for b in blocks)
-        blocks = [b if len(b) == 4 else (*b, 4, 2) for b in blocks]
-    except (ValueError, AssertionError):
+    except ValueError:
+        blocks = []
+    if not blocks or not all(valid(b) for b in blocks):
         parser.error(f"--blocks: expected QxK or QxKxWARPSxSTAGES, block sizes powers of two >= 16 "
                      f"(e.g. 128x64 or 64x64x8x3), got {args.blocks}")
+    blocks = [b if len(b) == 4 else (*b, 4, 2) for b in blocks]
 
     import jax
     import jax.numpy as jnp

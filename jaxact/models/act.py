@@ -479,9 +479,10 @@ def _activation(name: str, x):
     return nn.relu(x) if name == "relu" else nn.gelu(x, approximate=False)  # torch's F.gelu is the exact erf form
 
 
-# Candidate, off until measured on a GPU: the feed-forward and residual dropouts with attention's hashed keep mask
-# (attention.hashed_dropout: recomputed in the backward pass, nothing stored, no threefry draw) instead of
-# flax's nn.Dropout. benchmarks/act_profile.py's part "hashed_dropout" times it against the default.
+# Candidate: the feed-forward and residual dropouts with attention's hashed keep mask (attention.hashed_dropout:
+# recomputed in the backward pass, nothing stored, no threefry draw) instead of flax's nn.Dropout. Measured on an
+# H100 (docs/benchmarks.md, run 10): 1.04x the default step, 70 MB less; off until a same-run train_step.py check.
+# Read at trace time: set it before the first train step is compiled.
 HASHED_DROPOUT = False
 
 
