@@ -18,8 +18,12 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   ``resnet.max_pool_3x3_s2``: what the custom max-pool backward buys.
 * ``pad_maxpool``: ``new`` with the previous custom max-pool backward (a sum of 9 strided pads, bitwise the same
   gradient) instead of the parity gather: what the parity gather buys.
-* ``optax_norm``: ``new`` with ``optax.global_norm`` (one reduction per leaf) for the clip and the norm metrics
-  instead of ``train.global_norm`` (groups of 32 concatenated leaves): what the grouped norm buys.
+* ``optax_norm``: ``new`` with ``optax.global_norm`` (one reduction per leaf) for the clip's grad norm
+  instead of ``train.global_norm`` (large leaves alone, small ones in groups of 32 concatenated): what that buys.
+* ``grouped_norm``: ``new`` with every leaf in a group's concatenation (``train._NORM_SOLO_ELEMENTS`` out of
+  reach, the norm before run 11): what reducing the large leaves alone buys.
+* ``param_norm_metric``: ``new`` plus the params' norm computed in every step (as before run 11) instead of on
+  demand at logging: what moving it out of the step buys.
 * ``flat_adam``: ``new`` with each Adam of the optimizer wrapped in ``optax.flatten`` (moments as one flat
   vector per learning-rate group, so the update is a few large kernels instead of one per leaf): what that would
   buy; it changes the checkpointed optimizer-state layout, so it is not the default.
@@ -27,8 +31,8 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   learning-rate group (backbone / default), sliced into the model's tree inside the loss, through the library's
   ``make_train_step``: one cast, one clip norm and one Adam update per group instead of per-leaf kernels. The
   library's train state and checkpoints stay per leaf: what a flat parameter layout would buy.
-* ``hashed_dropout``: ``new`` with ``act.HASHED_DROPOUT = True`` (the feed-forward and residual dropouts with
-  the hashed keep mask, recomputed in the backward pass) instead of flax's ``nn.Dropout``: what that would buy.
+* ``flax_dropout``: ``new`` with ``act.HASHED_DROPOUT = False`` (flax's ``nn.Dropout`` for the feed-forward and
+  residual dropouts) instead of the hashed keep mask recomputed in the backward pass: what the hashed one buys.
 * ``no_attn_dropout``: ``new`` without dropout on the attention probabilities (so cuDNN flash attention runs in
   training too): what that would buy; it changes LeRobot's training recipe, so it is not the default.
 * ``xla_attention``: ``new`` with the attention-probability dropout as a stored RngBitGenerator mask on
@@ -64,7 +68,7 @@ CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
 PARTS = ("new", "unfused_attention", "baseline", "jax_maxpool", "pad_maxpool", "optax_norm", "flat_adam",
-         "flat_params", "hashed_dropout", "no_attn_dropout", "xla_attention", "direct_stem", "parts")
+         "flat_params", "flax_dropout", "grouped_norm", "param_norm_metric", "no_attn_dropout", "xla_attention", "direct_stem", "parts")
 
 
 def _import_jaxact(root: Path):
@@ -239,8 +243,10 @@ def run_train_step(args, part: str) -> dict:
             return attention.reference_attention(q, k, v, key_mask, keep, rate)
 
         attention.attention = stored_mask_attention
-    if part == "hashed_dropout":
-        act.HASHED_DROPOUT = True
+    if part == "flax_dropout":
+        act.HASHED_DROPOUT = False
+    if part == "grouped_norm":
+        train._NORM_SOLO_ELEMENTS = 2**62
     if part == "no_attn_dropout":
         class NoProbabilityDropout(act.MultiheadAttention):
             def __post_init__(self):
@@ -256,6 +262,14 @@ def run_train_step(args, part: str) -> dict:
     optimizer = train.make_optimizer(train_config)
     step = train.make_train_step(loss_fn, optimizer,
                                  mesh=train.make_mesh(data_parallel=False), compute_dtype=args.dtype)
+    if part == "param_norm_metric":  # the library's step, then the new params' norm, in one program
+        library_step = step.jitted
+
+        def step_with_param_norm(state, batch):
+            new_state, metrics = library_step(state, batch)
+            return new_state, {**metrics, "param_norm": train.global_norm(new_state.params)}
+
+        step.jitted = jax.jit(step_with_param_norm, donate_argnums=(0,))
     state = step.place_state(train.create_train_state({"params": params, "constants": constants}, optimizer, 0))
     batch = step.place_batch(host_batch)
     start = time.perf_counter()

@@ -479,15 +479,21 @@ def _activation(name: str, x):
     return nn.relu(x) if name == "relu" else nn.gelu(x, approximate=False)  # torch's F.gelu is the exact erf form
 
 
-# Candidate: the feed-forward and residual dropouts with attention's hashed keep mask (attention.hashed_dropout:
-# recomputed in the backward pass, nothing stored, no threefry draw) instead of flax's nn.Dropout. Measured on an
-# H100 (docs/benchmarks.md, run 10): 1.04x the default step, 70 MB less; off until a same-run train_step.py check.
+# The feed-forward and residual dropouts use attention's hashed keep mask (attention.hashed_dropout: recomputed in
+# the backward pass, nothing stored, no threefry draw) instead of flax's nn.Dropout: on an H100 (docs/benchmarks.md,
+# run 10) 1.04x the step and 70 MB less. Same rate, another draw than flax's. False: flax's nn.Dropout.
 # Read at trace time: set it before the first train step is compiled.
-HASHED_DROPOUT = False
+HASHED_DROPOUT = True
+
+
+_HASHED_DROPOUT_MAX_ELEMENTS = 2**32 - 1  # the keep mask's flat uint32 index (attention._check_indexable)
 
 
 class _HashedDropout(nn.Module):
-    """``nn.Dropout``'s interface over :func:`attention.hashed_dropout` (rng stream ``"dropout"``)."""
+    """``nn.Dropout``'s interface over :func:`attention.hashed_dropout` (rng stream ``"dropout"``).
+
+    An input of 2**32 or more elements (a global batch of thousands of samples) would wrap the mask's uint32
+    index: it falls back to flax's ``nn.Dropout``."""
 
     rate: float
 
@@ -495,6 +501,8 @@ class _HashedDropout(nn.Module):
     def __call__(self, x, deterministic: bool):
         if deterministic or self.rate == 0.0:
             return x
+        if x.size > _HASHED_DROPOUT_MAX_ELEMENTS:
+            return nn.Dropout(self.rate, name="wide")(x, deterministic=False)
         seed = jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32)
         return attention.hashed_dropout(x, seed, self.rate)
 

@@ -82,20 +82,28 @@ REPORTERS = ("wandb", "tensorboard")
 
 
 _NORM_LEAVES_PER_REDUCTION = 32
+# Leaves of at least this many elements are reduced on their own (one kernel that reads the leaf once) instead of
+# being copied into a group's concatenation: ACT's ~80 large weights make ~95 % of its 52 M parameters.
+_NORM_SOLO_ELEMENTS = 2**16
 
 
 def global_norm(tree) -> jax.Array:
-    """The L2 norm over all leaves of ``tree`` (float32 scalar), as ``optax.global_norm``, in a few reductions.
+    """The L2 norm over all leaves of ``tree`` (float32 scalar), as ``optax.global_norm``, in few reductions.
 
     optax reduces every leaf on its own: on a GPU that is one small kernel per leaf (ACT has 193 parameter leaves,
-    about 0.6 ms of a bf16 train step on an H200, measured). Here the leaves are raveled and concatenated in
-    groups of 32, so XLA emits one fused reduction per group.
+    about 0.6 ms of a bf16 train step on an H200, measured). Here each large leaf (>= ``_NORM_SOLO_ELEMENTS``) is
+    reduced alone, and the small ones are raveled and concatenated in groups of 32, one fused reduction per group,
+    so no large leaf is copied.
     """
     leaves = [jnp.ravel(leaf).astype(jnp.float32) for leaf in jax.tree_util.tree_leaves(tree)]
     if not leaves:
         return jnp.zeros((), jnp.float32)
-    groups = [leaves[i:i + _NORM_LEAVES_PER_REDUCTION] for i in range(0, len(leaves), _NORM_LEAVES_PER_REDUCTION)]
-    return jnp.sqrt(sum(jnp.sum(jnp.square(jnp.concatenate(group))) for group in groups))
+    large = [leaf for leaf in leaves if leaf.size >= _NORM_SOLO_ELEMENTS]
+    small = [leaf for leaf in leaves if leaf.size < _NORM_SOLO_ELEMENTS]
+    groups = [small[i:i + _NORM_LEAVES_PER_REDUCTION] for i in range(0, len(small), _NORM_LEAVES_PER_REDUCTION)]
+    parts = [jnp.sum(jnp.square(leaf)) for leaf in large]
+    parts += [jnp.sum(jnp.square(jnp.concatenate(group))) for group in groups]
+    return jnp.sqrt(sum(parts))
 
 
 class TrainConfigError(ValueError):
@@ -217,16 +225,20 @@ def backbone_labels(params) -> Any:
     return jax.tree_util.tree_map_with_path(label, params)
 
 
-def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
-    """torch's ``clip_grad_norm_``: g * min(1, max_norm / (||g||_2 + 1e-6)) over all leaves."""
+def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformationExtraArgs:
+    """torch's ``clip_grad_norm_``: g * min(1, max_norm / (||g||_2 + 1e-6)) over all leaves.
 
-    def update_fn(updates, state, params=None):
-        del params
-        norm = global_norm(updates)
+    ``update(..., global_grad_norm=n)`` uses ``n`` as ||g||_2 (the train step computes it once for its
+    ``grad_norm`` metric too); without it the norm is computed here.
+    """
+
+    def update_fn(updates, state, params=None, *, global_grad_norm=None, **extra_args):
+        del params, extra_args
+        norm = global_norm(updates) if global_grad_norm is None else global_grad_norm
         scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
         return jax.tree_util.tree_map(lambda g: (g * scale).astype(g.dtype), updates), state
 
-    return optax.GradientTransformation(lambda params: optax.EmptyState(), update_fn)
+    return optax.GradientTransformationExtraArgs(lambda params: optax.EmptyState(), update_fn)
 
 
 def _adam_like(config: TrainConfig, lr: float) -> optax.GradientTransformation:
@@ -356,11 +368,14 @@ def make_train_step(
 ) -> "TrainStep":
     """``train_step(state, batch) -> (state, metrics)``, jitted once (state replicated, batch on the data axis).
 
-    metrics: the loss function's, plus ``grad_norm`` (before clipping) and ``param_norm``.
+    metrics: the loss function's, plus ``grad_norm`` (before clipping; computed once and passed to the optimizer
+    as ``global_grad_norm``, which :func:`clip_by_global_norm_torch` uses). ``TrainStep.param_norm(state)`` gives
+    the params' norm on demand (``fit`` logs it), so a step does not pay for it.
     """
     dtype = jnp.dtype(compute_dtype)
     mesh = mesh if mesh is not None else make_mesh()
     sharded = _Sharded(mesh)
+    optimizer = optax.with_extra_args_support(optimizer)  # a plain transformation ignores global_grad_norm
 
     def train_step(state: TrainState, batch):
         rng, step_rng = jax.random.split(jax.random.wrap_key_data(state.rng))
@@ -375,10 +390,11 @@ def make_train_step(
             return jnp.asarray(loss, jnp.float32), metrics
 
         (loss, metrics), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        grad_norm = global_norm(grads)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params, global_grad_norm=grad_norm)
         params = optax.apply_updates(state.params, updates)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
-        metrics.update(loss=loss, grad_norm=global_norm(grads), param_norm=global_norm(params))
+        metrics.update(loss=loss, grad_norm=grad_norm)
         new_state = state.replace(params=params, opt_state=opt_state, step=state.step + 1,
                                   rng=jax.random.key_data(rng))
         return new_state, metrics
@@ -389,7 +405,9 @@ def make_train_step(
         out_shardings=(sharded.replicated, sharded.replicated),
         donate_argnums=(0,) if donate else (),
     )
-    return TrainStep(jitted, sharded)
+    param_norm = jax.jit(lambda state: global_norm(state.params), in_shardings=(sharded.replicated,),
+                         out_shardings=sharded.replicated)
+    return TrainStep(jitted, sharded, param_norm)
 
 
 class TrainStep:
@@ -399,10 +417,11 @@ class TrainStep:
     inputs must be, so it compiles once and never re-traces. ``place_batch`` shards a host batch on the data axis.
     """
 
-    def __init__(self, jitted, sharded: "_Sharded"):
+    def __init__(self, jitted, sharded: "_Sharded", param_norm: Callable[[TrainState], jax.Array]):
         self.jitted = jitted
         self.mesh = sharded.mesh
         self._sharded = sharded
+        self.param_norm = param_norm  # (state) -> float32 scalar: the L2 norm of state.params
 
     def __call__(self, state: TrainState, batch):
         return self.jitted(state, batch)
@@ -740,6 +759,7 @@ def fit(
             if step % config.log_every == 0 or step == config.steps:
                 host = jax.device_get(window)
                 means = {key: float(np.mean([m[key] for m in host])) for key in host[0]}
+                means["param_norm"] = float(train_step.param_norm(state))  # at this step, not a window mean
                 elapsed = time.perf_counter() - window_start
                 sink.write({"step": step, "split": "train", **means,
                             "steps_per_s": len(host) / max(elapsed, 1e-9)})

@@ -9,6 +9,7 @@ import math
 from pathlib import Path
 
 import jax
+import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -172,8 +173,8 @@ def test_eval_mode_is_deterministic_and_skips_the_vae(tiny):
 
 
 def test_hashed_dropout_switch_changes_only_the_training_draws(tiny, monkeypatch):
-    """act.HASHED_DROPOUT swaps flax's dropout for the hashed one: training losses stay seedable and differ by
-    seed, the eval loss is the same function."""
+    """act.HASHED_DROPOUT (on by default) uses the hashed dropout instead of flax's: training losses stay seedable
+    and differ by seed, the eval loss is the same function."""
     config, params, constants, stats, batch, golden = tiny
     config = dataclasses.replace(config, dropout=0.1)
 
@@ -184,13 +185,33 @@ def test_hashed_dropout_switch_changes_only_the_training_draws(tiny, monkeypatch
                                  norm_stats=stats)[0]
         return [float(train_loss(jax.random.key(i))) for i in (0, 0, 1)], float(eval_loss)
 
-    (flax_a, flax_a2, flax_b), flax_eval = losses()
-    monkeypatch.setattr(act, "HASHED_DROPOUT", True)
+    assert act.HASHED_DROPOUT  # the default
     (hashed_a, hashed_a2, hashed_b), hashed_eval = losses()
+    monkeypatch.setattr(act, "HASHED_DROPOUT", False)
+    (flax_a, flax_a2, flax_b), flax_eval = losses()
     assert hashed_a == hashed_a2 and hashed_a != hashed_b  # seedable, and the seed matters
     assert flax_a == flax_a2 and hashed_a != flax_a  # another draw than flax's
     np.testing.assert_allclose(hashed_eval, flax_eval, rtol=1e-6)
     np.testing.assert_allclose(hashed_a, flax_a, rtol=0.2)  # same rate: a loss of the same size
+
+
+def test_hashed_dropout_falls_back_to_flax_dropout_past_the_mask_index_limit(monkeypatch):
+    # Past 2**32 - 1 elements the hashed mask's uint32 index would wrap: such inputs get flax's nn.Dropout (the same
+    # "dropout" rng stream), shown here with the limit lowered to 100 elements.
+    layer = act._HashedDropout(0.5)
+    x = jnp.ones((4, 64))
+    rngs = {"dropout": jax.random.key(3)}
+    hashed = layer.apply({}, x, False, rngs=rngs)
+    monkeypatch.setattr(act, "_HASHED_DROPOUT_MAX_ELEMENTS", 100)
+    fallback = layer.apply({}, x, False, rngs=rngs)
+
+    class FlaxDropout(nn.Module):  # the same module path as the fallback's, so the same rng draw
+        @nn.compact
+        def __call__(self, x):
+            return nn.Dropout(0.5, name="wide")(x, deterministic=False)
+
+    np.testing.assert_array_equal(fallback, FlaxDropout().apply({}, x, rngs=rngs))
+    assert set(np.unique(np.asarray(hashed))) <= {0.0, 2.0} and not np.array_equal(fallback, hashed)
 
 
 def test_bfloat16_compute_is_close_to_float32(tiny):
