@@ -19,9 +19,9 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
 * ``pad_maxpool``: ``new`` with the previous custom max-pool backward (a sum of 9 strided pads, bitwise the same
   gradient) instead of the parity gather: what the parity gather buys.
 * ``optax_norm``: ``new`` with ``optax.global_norm`` (one reduction per leaf) for the clip's grad norm
-  instead of ``train.global_norm`` (large leaves alone, small ones in groups of 32 concatenated): what that buys.
-* ``grouped_norm``: ``new`` with every leaf in a group's concatenation (``train._NORM_SOLO_ELEMENTS`` out of
-  reach, the norm before run 11): what reducing the large leaves alone buys.
+  instead of ``train.global_norm`` (groups of 32 concatenated leaves): what the grouped norm buys.
+* ``separate_stem_pool``: ``new`` with the stem's ReLU then max-pool as two ops (``resnet.FUSED_STEM_POOL =
+  False``) instead of the fused ReLU + max-pool that keeps only an int8 index: what the fused one buys.
 * ``param_norm_metric``: ``new`` plus the params' norm computed in every step (as before run 11) instead of on
   demand at logging: what moving it out of the step buys.
 * ``flat_adam``: ``new`` with each Adam of the optimizer wrapped in ``optax.flatten`` (moments as one flat
@@ -68,7 +68,7 @@ CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
 PARTS = ("new", "unfused_attention", "baseline", "jax_maxpool", "pad_maxpool", "optax_norm", "flat_adam",
-         "flat_params", "flax_dropout", "grouped_norm", "param_norm_metric", "no_attn_dropout", "xla_attention", "direct_stem", "parts")
+         "flat_params", "flax_dropout", "separate_stem_pool", "param_norm_metric", "no_attn_dropout", "xla_attention", "direct_stem", "parts")
 
 
 def _import_jaxact(root: Path):
@@ -245,8 +245,8 @@ def run_train_step(args, part: str) -> dict:
         attention.attention = stored_mask_attention
     if part == "flax_dropout":
         act.HASHED_DROPOUT = False
-    if part == "grouped_norm":
-        train._NORM_SOLO_ELEMENTS = 2**62
+    if part == "separate_stem_pool":
+        resnet.FUSED_STEM_POOL = False
     if part == "no_attn_dropout":
         class NoProbabilityDropout(act.MultiheadAttention):
             def __post_init__(self):

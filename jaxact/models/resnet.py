@@ -21,6 +21,7 @@ Usage::
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import Any
 
@@ -184,7 +185,12 @@ def _first_max_index(x: jax.Array, y: jax.Array) -> jax.Array:
 
 def _max_pool_bwd(residuals, g):
     x, y = residuals
-    first = _first_max_index(x, y)
+    return (_max_pool_grad(_first_max_index(x, y), g, x.shape),)
+
+
+def _max_pool_grad(first: jax.Array, g: jax.Array, input_shape) -> jax.Array:
+    """(N, H, W, C) gradient of the input: each window's ``g`` at its element ``first`` (int8 3 * di + dj; any
+    other value, e.g. 9, sends nothing)."""
     zero = jnp.zeros((), g.dtype)
 
     def part(di, dj, shift_rows=False, shift_cols=False):
@@ -204,14 +210,53 @@ def _max_pool_bwd(residuals, g):
     odd_even = part(0, 1, shift_rows=True) + part(2, 1)
     odd_odd = (part(0, 0, shift_rows=True, shift_cols=True) + part(0, 2, shift_rows=True)
                + part(2, 0, shift_cols=True) + part(2, 2))
-    n, ho, wo, c = y.shape
+    n, ho, wo, c = g.shape
     even_rows = jnp.stack([even_even, even_odd], axis=3).reshape(n, ho, 2 * wo, c)
     odd_rows = jnp.stack([odd_even, odd_odd], axis=3).reshape(n, ho, 2 * wo, c)
     grad = jnp.stack([even_rows, odd_rows], axis=2).reshape(n, 2 * ho, 2 * wo, c)
-    return (grad[:, :x.shape[1], :x.shape[2], :],)
+    return grad[:, :input_shape[1], :input_shape[2], :]
 
 
 max_pool_3x3_s2.defvjp(_max_pool_fwd, _max_pool_bwd)
+
+
+# The stem as ``max_pool_3x3_s2(relu(x))`` (torchvision's order), or the fused :func:`relu_max_pool_3x3_s2`.
+FUSED_STEM_POOL = True
+
+
+def relu_max_pool_3x3_s2(x: jax.Array) -> jax.Array:
+    """``max_pool_3x3_s2(relu(x))``, the same values and the same gradient, as ``relu(max_pool_3x3_s2(x))``.
+
+    ReLU is monotone, so pooling first gives the same values; where a window's max is positive its first maximum
+    is the same element either way, and where it is not, ReLU's gradient (0 at x <= 0) sends nothing. The forward
+    keeps only each window's int8 first-max index (9 where the max is not positive), so the backward reads neither
+    the full-resolution ``x`` nor a ReLU mask of it.
+    """
+    return _relu_max_pool(x, tuple(x.shape[1:3]))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _relu_max_pool(x: jax.Array, input_hw: tuple[int, int]) -> jax.Array:
+    return jnp.maximum(max_pool_3x3_s2(x), jnp.zeros((), x.dtype))
+
+
+def _relu_max_pool_fwd(x, input_hw):
+    _, views = _max_pool_views(x)
+    y = views[0]
+    for view in views[1:]:
+        y = jnp.maximum(y, view)
+    first = jnp.full(y.shape, 8, jnp.int8)
+    for index in range(7, -1, -1):
+        first = jnp.where(views[index] == y, jnp.int8(index), first)
+    zero = jnp.zeros((), x.dtype)
+    return jnp.maximum(y, zero), jnp.where(y > zero, first, jnp.int8(9))
+
+
+def _relu_max_pool_bwd(input_hw, first, g):
+    return (_max_pool_grad(first, g, (g.shape[0], *input_hw)),)
+
+
+_relu_max_pool.defvjp(_relu_max_pool_fwd, _relu_max_pool_bwd)
 
 
 class BasicBlock(nn.Module):
@@ -250,8 +295,7 @@ class ResNet18(nn.Module):
         x = images.astype(self.dtype)
         x = conv_frozen_bn(x, 64, 7, 2, 3, "conv1", "bn1", self.dtype, self.param_dtype,
                            space_to_depth=STEM_SPACE_TO_DEPTH)
-        x = nn.relu(x)
-        x = max_pool_3x3_s2(x)
+        x = relu_max_pool_3x3_s2(x) if FUSED_STEM_POOL else max_pool_3x3_s2(nn.relu(x))
         in_features = 64
         for stage, features, stride in RESNET18_STAGES:
             for index in range(2):

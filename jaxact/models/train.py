@@ -82,28 +82,21 @@ REPORTERS = ("wandb", "tensorboard")
 
 
 _NORM_LEAVES_PER_REDUCTION = 32
-# Leaves of at least this many elements are reduced on their own (one kernel that reads the leaf once) instead of
-# being copied into a group's concatenation: ACT's ~80 large weights make ~95 % of its 52 M parameters.
-_NORM_SOLO_ELEMENTS = 2**16
 
 
 def global_norm(tree) -> jax.Array:
-    """The L2 norm over all leaves of ``tree`` (float32 scalar), as ``optax.global_norm``, in few reductions.
+    """The L2 norm over all leaves of ``tree`` (float32 scalar), as ``optax.global_norm``, in a few reductions.
 
     optax reduces every leaf on its own: on a GPU that is one small kernel per leaf (ACT has 193 parameter leaves,
-    about 0.6 ms of a bf16 train step on an H200, measured). Here each large leaf (>= ``_NORM_SOLO_ELEMENTS``) is
-    reduced alone, and the small ones are raveled and concatenated in groups of 32, one fused reduction per group,
-    so no large leaf is copied.
+    about 0.6 ms of a bf16 train step on an H200, measured). Here the leaves are raveled and concatenated in
+    groups of 32, so XLA emits one fused reduction per group. (Reducing the large leaves alone instead, without
+    copying them, was 0.16 ms slower a step on an H100: docs/benchmarks.md, run 11.)
     """
     leaves = [jnp.ravel(leaf).astype(jnp.float32) for leaf in jax.tree_util.tree_leaves(tree)]
     if not leaves:
         return jnp.zeros((), jnp.float32)
-    large = [leaf for leaf in leaves if leaf.size >= _NORM_SOLO_ELEMENTS]
-    small = [leaf for leaf in leaves if leaf.size < _NORM_SOLO_ELEMENTS]
-    groups = [small[i:i + _NORM_LEAVES_PER_REDUCTION] for i in range(0, len(small), _NORM_LEAVES_PER_REDUCTION)]
-    parts = [jnp.sum(jnp.square(leaf)) for leaf in large]
-    parts += [jnp.sum(jnp.square(jnp.concatenate(group))) for group in groups]
-    return jnp.sqrt(sum(parts))
+    groups = [leaves[i:i + _NORM_LEAVES_PER_REDUCTION] for i in range(0, len(leaves), _NORM_LEAVES_PER_REDUCTION)]
+    return jnp.sqrt(sum(jnp.sum(jnp.square(jnp.concatenate(group))) for group in groups))
 
 
 class TrainConfigError(ValueError):

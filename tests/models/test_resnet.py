@@ -276,6 +276,37 @@ def test_max_pool_backward_gives_each_window_gradient_to_its_first_maximum():
     np.testing.assert_array_equal(grad[0, :, :, 0], [[1.0, 0.0], [0.0, 0.0]])
 
 
+def test_fused_relu_max_pool_equals_relu_then_max_pool_in_values_and_gradients():
+    # Integer-valued input around 0: ties, windows whose max is 0 or negative; odd and even sizes; bf16 too.
+    for shape, dtype in (((2, 9, 11, 3), jnp.float32), ((1, 10, 8, 2), jnp.float32), ((2, 7, 6, 4), jnp.bfloat16)):
+        x = jnp.round(1.5 * jax.random.normal(jax.random.key(shape[1]), shape) - 0.5).astype(dtype)
+        separate = lambda z: resnet.max_pool_3x3_s2(jax.nn.relu(z))  # noqa: E731
+        y = resnet.relu_max_pool_3x3_s2(x)
+        assert y.dtype == dtype
+        np.testing.assert_array_equal(np.asarray(y, np.float32), np.asarray(separate(x), np.float32))
+        weights = jax.random.normal(jax.random.key(7), y.shape).astype(dtype)
+        grad = jax.grad(lambda z: jnp.sum((resnet.relu_max_pool_3x3_s2(z) * weights).astype(jnp.float32)))(x)
+        want = jax.grad(lambda z: jnp.sum((separate(z) * weights).astype(jnp.float32)))(x)
+        np.testing.assert_array_equal(np.asarray(grad, np.float32), np.asarray(want, np.float32))
+    # A window whose max is negative sends nothing back; a positive one sends to its first maximum.
+    x = jnp.array([[-3.0, -1.0], [-1.0, -2.0]])[None, :, :, None]
+    np.testing.assert_array_equal(jax.grad(lambda z: resnet.relu_max_pool_3x3_s2(z).sum())(x), 0.0)
+    grad = jax.grad(lambda z: resnet.relu_max_pool_3x3_s2(z).sum())(-x)
+    np.testing.assert_array_equal(grad[0, :, :, 0], [[1.0, 0.0], [0.0, 0.0]])
+
+
+def test_resnet_stem_fused_pool_is_the_same_function(monkeypatch):
+    model = resnet.ResNet18()
+    images = jax.random.uniform(jax.random.key(0), (2, 40, 56, 3))
+    variables = model.init(jax.random.key(1), images)
+    loss = lambda params: jnp.sum(model.apply({**variables, "params": params}, images) ** 2)  # noqa: E731
+    fused_value, fused_grad = jax.value_and_grad(loss)(variables["params"])
+    monkeypatch.setattr(resnet, "FUSED_STEM_POOL", False)
+    value, grad = jax.value_and_grad(loss)(variables["params"])
+    np.testing.assert_allclose(fused_value, value, rtol=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), fused_grad, grad)
+
+
 def test_load_torchvision_pth_and_safetensors(tmp_path):
     state_dict = _torchvision_state_dict(seed=3)
     pth = tmp_path / "resnet18-test.pth"

@@ -172,19 +172,6 @@ def test_global_norm_equals_optax_in_a_few_reductions_for_many_leaves():
     assert float(global_norm({})) == 0.0
 
 
-def test_global_norm_reduces_large_leaves_alone_without_copying_them():
-    # Two leaves of 2**16 elements and more are reduced on their own; the 40 small ones in groups of 32 (2 more
-    # reductions), so no concatenation holds a large leaf.
-    tree = {"big": jnp.full((256, 256), 0.5), "bigger": jnp.full((3, 512, 64), -0.25),
-            "small": [jnp.full((7,), 2.0) for _ in range(40)]}
-    want = np.sqrt(256 * 256 * 0.25 + 3 * 512 * 64 * 0.0625 + 40 * 7 * 4.0)
-    np.testing.assert_allclose(global_norm(tree), want, rtol=1e-6)
-    eqns = jax.make_jaxpr(global_norm)(tree).eqns
-    assert len([e for e in eqns if e.primitive.name == "reduce_sum"]) == 4
-    concatenated = [e.outvars[0].aval.size for e in eqns if e.primitive.name == "concatenate"]
-    assert concatenated == [32 * 7, 8 * 7]
-
-
 def test_adam_preset_adds_l2_decay_to_the_gradient_like_torch_adam():
     config = TrainConfig.bc_study(weight_decay=0.5, lr=0.1, grad_clip_norm=None)
     params = {"w": jnp.array([2.0])}
