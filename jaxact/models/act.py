@@ -481,7 +481,7 @@ def _activation(name: str, x):
 
 # The feed-forward and residual dropouts use attention's hashed keep mask (attention.hashed_dropout: recomputed in
 # the backward pass, nothing stored, no threefry draw) instead of flax's nn.Dropout: on an H100 (docs/benchmarks.md,
-# run 10) 1.04x the step and 70 MB less. Same rate, another draw than flax's. False: flax's nn.Dropout.
+# run 11) 0.52 ms a step faster and 150 MB less. Same rate, another draw than flax's. False: flax's nn.Dropout.
 # Read at trace time: set it before the first train step is compiled.
 HASHED_DROPOUT = True
 

@@ -218,16 +218,19 @@ def backbone_labels(params) -> Any:
     return jax.tree_util.tree_map_with_path(label, params)
 
 
-def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformationExtraArgs:
+def clip_by_global_norm_torch(max_norm: float, *, first_in_chain: bool = False) -> optax.GradientTransformationExtraArgs:
     """torch's ``clip_grad_norm_``: g * min(1, max_norm / (||g||_2 + 1e-6)) over all leaves.
 
-    ``update(..., global_grad_norm=n)`` uses ``n`` as ||g||_2 (the train step computes it once for its
-    ``grad_norm`` metric too); without it the norm is computed here.
+    ``first_in_chain=True`` says this clip sees the raw gradients (it is the optimizer's first transformation, as
+    in :func:`make_optimizer`): it then takes ||g||_2 from the ``global_grad_norm`` extra argument when given
+    (the train step computes that norm once, for its ``grad_norm`` metric too). Otherwise, or without the
+    argument, it computes the norm of the updates it receives.
     """
 
     def update_fn(updates, state, params=None, *, global_grad_norm=None, **extra_args):
         del params, extra_args
-        norm = global_norm(updates) if global_grad_norm is None else global_grad_norm
+        given = first_in_chain and global_grad_norm is not None
+        norm = global_grad_norm if given else global_norm(updates)
         scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
         return jax.tree_util.tree_map(lambda g: (g * scale).astype(g.dtype), updates), state
 
@@ -244,7 +247,7 @@ def _adam_like(config: TrainConfig, lr: float) -> optax.GradientTransformation:
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
     """Global-norm clip, then (Adam|AdamW) with ``lr`` for most params and ``backbone_lr`` for the backbone."""
-    parts = [clip_by_global_norm_torch(config.grad_clip_norm)] if config.grad_clip_norm is not None else []
+    parts = [clip_by_global_norm_torch(config.grad_clip_norm, first_in_chain=True)] if config.grad_clip_norm is not None else []
     if config.backbone_lr == config.lr:
         parts.append(_adam_like(config, config.lr))
     else:
@@ -362,7 +365,7 @@ def make_train_step(
     """``train_step(state, batch) -> (state, metrics)``, jitted once (state replicated, batch on the data axis).
 
     metrics: the loss function's, plus ``grad_norm`` (before clipping; computed once and passed to the optimizer
-    as ``global_grad_norm``, which :func:`clip_by_global_norm_torch` uses). ``TrainStep.param_norm(state)`` gives
+    as ``global_grad_norm``, which a first-in-chain :func:`clip_by_global_norm_torch` uses). ``TrainStep.param_norm(state)`` gives
     the params' norm on demand (``fit`` logs it), so a step does not pay for it.
     """
     dtype = jnp.dtype(compute_dtype)

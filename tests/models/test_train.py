@@ -18,6 +18,7 @@ from jaxact.models.train import (
     TrainConfig,
     TrainConfigError,
     backbone_labels,
+    clip_by_global_norm_torch,
     create_train_state,
     fit,
     global_norm,
@@ -155,6 +156,21 @@ def test_adamw_matches_torch_formula_with_clipping_and_backbone_lr():
                                rtol=1e-6)
     np.testing.assert_allclose(new["head"]["w"], torch_adamw(np.array([3.0]), np.array([-16.0]), 0.1), rtol=1e-6)
     assert backbone_labels(params) == {"backbone_top": {"w": "backbone"}, "head": {"w": "default"}}
+
+
+def test_clip_takes_the_train_steps_grad_norm_only_when_it_sees_the_raw_gradients():
+    grads = {"w": jnp.array([3.0, 4.0])}  # ||g|| = 5
+    first = clip_by_global_norm_torch(1.0, first_in_chain=True)
+    later = clip_by_global_norm_torch(1.0)
+    # First in the chain: the step's norm is the norm of what the clip sees, so it is used as given.
+    clipped, _ = first.update(grads, first.init(grads), global_grad_norm=jnp.float32(10.0))
+    np.testing.assert_allclose(clipped["w"], [0.3, 0.4], rtol=1e-5)
+    # Elsewhere (after another transformation) the raw gradients' norm would be wrong: it computes its own.
+    scaled = optax.chain(optax.scale(2.0), later)
+    clipped, _ = scaled.update(grads, scaled.init(grads), global_grad_norm=jnp.float32(5.0))
+    np.testing.assert_allclose(clipped["w"], [0.6, 0.8], rtol=1e-5)  # ||2g|| = 10 -> scaled to norm 1
+    for clip in (first, later):  # without the argument: its own norm
+        np.testing.assert_allclose(clip.update(grads, clip.init(grads))[0]["w"], [0.6, 0.8], rtol=1e-5)
 
 
 def test_global_norm_equals_optax_in_a_few_reductions_for_many_leaves():
