@@ -72,6 +72,9 @@ def test_fit_compiles_the_train_and_eval_steps_once(tmp_path):
     assert [r["step"] for r in records if r["split"] == "train"] == [3, 6, 9, 12]
     assert [r["step"] for r in records if r["split"] == "val"] == [4, 8, 12]
     assert {"loss", "mae", "grad_norm", "param_norm", "steps_per_s"} <= set(records[0])
+    # param_norm is the params' norm at the logged step (computed on demand, not inside every step).
+    final = [r for r in records if r["split"] == "train"][-1]
+    np.testing.assert_allclose(final["param_norm"], float(global_norm(result.state.params)), rtol=1e-6)
     assert (tmp_path / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     saved = json.loads((tmp_path / "config.json").read_text())
     assert saved["train_config"]["optimizer"] == "adam" and saved["train_config"]["batch_size"] == 4
