@@ -68,7 +68,8 @@ CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
 PARTS = ("new", "unfused_attention", "baseline", "jax_maxpool", "pad_maxpool", "optax_norm", "flat_adam",
-         "flat_params", "flax_dropout", "separate_stem_pool", "param_norm_metric", "no_attn_dropout", "xla_attention", "direct_stem", "parts")
+         "flat_params", "flax_dropout", "separate_stem_pool", "param_norm_metric", "no_attn_dropout",
+         "xla_attention", "direct_stem", "parts")
 
 
 def _import_jaxact(root: Path):

@@ -43,6 +43,7 @@ def main(argv=None) -> int:
                         help="fused launches to time: block_q x block_k (powers of two >= 16), optionally "
                              "x num_warps x num_stages (default 64x64, i.e. 64x64x4x2)")
     args = parser.parse_args(argv)
+
     def valid(b):
         return (len(b) in (2, 4) and min(b) >= 1 and b[0] >= 16 and b[1] >= 16
                 and not b[0] & (b[0] - 1) and not b[1] & (b[1] - 1))

@@ -3,7 +3,7 @@
 # Usage (device tool, carry [".whl", ".gl"]):  bash benchmarks/run_gpu.sh ENTRY...   (entries: the case labels below)
 #   the train ratio and predict check (H100):  train-bf16 predict train-bf16   (two same-run ratios, ~6 min cold);
 #   an A/B in the rest of that call:  profile-ab3  (AB_PARTS: act_profile parts, default "new separate_stem_pool");
-#   not yet run:  attn-blocks profile-ab2 sim-profile
+#   not yet run:  attn-blocks profile-ab2 sim-profile, and AB_PARTS="new flat_params" profile-ab3
 # Each benchmark prints one JSON line; all of them are appended to $OUT/results.jsonl, logs to $OUT/*.log.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -57,11 +57,7 @@ for what in "$@"; do case $what in
              --budget-s 180 --child-timeout-s 170 --dump-dir "$OUT/profile" ;;
   profile-ab2) run act_profile_ab2 timeout 420 python3 benchmarks/act_profile.py --parts flat_params parts pad_maxpool optax_norm \
              --steps 30 --budget-s 250 --child-timeout-s 190 --dump-dir "$OUT/profile_ab2" ;;
-  profile-rest)  # act_profile parts in whatever is left of a 560 s call (a part takes ~105 s: compile 64-86 s, 30 steps, trace)
-    left=$((560 - SECONDS))
-    if [ $left -gt 170 ]; then run act_profile_rest timeout $left python3 benchmarks/act_profile.py --parts new flat_params \
-             --steps 30 --budget-s $((left - 165)) --child-timeout-s 155 --dump-dir "$OUT/profile_rest"; fi ;;
-  profile-ab3)  # an A/B of act_profile parts ($AB_PARTS), in whatever is left of a 560 s call (parts: $AB_PARTS)
+  profile-ab3)  # act_profile parts ($AB_PARTS) in whatever is left of a 560 s call (~105 s a part: compile 64-86 s)
     left=$((560 - SECONDS))
     if [ $left -gt 170 ]; then run act_profile_ab3 timeout $left python3 benchmarks/act_profile.py \
              --parts ${AB_PARTS:-new separate_stem_pool} \

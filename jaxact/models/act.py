@@ -486,14 +486,11 @@ def _activation(name: str, x):
 HASHED_DROPOUT = True
 
 
-_HASHED_DROPOUT_MAX_ELEMENTS = 2**32 - 1  # the keep mask's flat uint32 index (attention._check_indexable)
-
-
 class _HashedDropout(nn.Module):
     """``nn.Dropout``'s interface over :func:`attention.hashed_dropout` (rng stream ``"dropout"``).
 
-    An input of 2**32 or more elements (a global batch of thousands of samples) would wrap the mask's uint32
-    index: it falls back to flax's ``nn.Dropout``."""
+    An input of more than ``attention.MAX_MASK_ELEMENTS`` (2**32 - 1; a global batch of thousands of samples)
+    would wrap the mask's uint32 index: it falls back to flax's ``nn.Dropout``."""
 
     rate: float
 
@@ -501,7 +498,7 @@ class _HashedDropout(nn.Module):
     def __call__(self, x, deterministic: bool):
         if deterministic or self.rate == 0.0:
             return x
-        if x.size > _HASHED_DROPOUT_MAX_ELEMENTS:
+        if x.size > attention.MAX_MASK_ELEMENTS:
             return nn.Dropout(self.rate, name="wide")(x, deterministic=False)
         seed = jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32)
         return attention.hashed_dropout(x, seed, self.rate)

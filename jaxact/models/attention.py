@@ -57,9 +57,11 @@ def dropout_keep_mask(seed: jax.Array, shape: tuple[int, ...], rate: float) -> j
     return bits >= _keep_threshold(rate)
 
 
+MAX_MASK_ELEMENTS = 2**32 - 1  # the keep mask hashes a uint32 flat index: more elements would wrap it
+
+
 def _check_indexable(size: int, caller: str) -> None:
-    """The keep mask hashes a uint32 flat index: more elements would wrap it."""
-    if size >= 2**32:
+    if size > MAX_MASK_ELEMENTS:
         raise ValueError(f"{caller}: {size} elements to mask; the keep mask indexes at most 2**32 - 1")
 
 

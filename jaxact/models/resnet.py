@@ -176,7 +176,10 @@ def _max_pool_fwd(x):
 
 def _first_max_index(x: jax.Array, y: jax.Array) -> jax.Array:
     """(N, Ho, Wo, C) int8: index 3 * di + dj of each window's first element equal to its max ``y``."""
-    _, views = _max_pool_views(x)
+    return _first_index_in_views(_max_pool_views(x)[1], y)
+
+
+def _first_index_in_views(views, y: jax.Array) -> jax.Array:
     first = jnp.full(y.shape, 8, jnp.int8)
     for index in range(7, -1, -1):
         first = jnp.where(views[index] == y, jnp.int8(index), first)
@@ -241,15 +244,11 @@ def _relu_max_pool(x: jax.Array, input_hw: tuple[int, int]) -> jax.Array:
 
 
 def _relu_max_pool_fwd(x, input_hw):
+    # The max and the first-max index from the same 9 views, so XLA fuses them into one pass over x.
     _, views = _max_pool_views(x)
-    y = views[0]
-    for view in views[1:]:
-        y = jnp.maximum(y, view)
-    first = jnp.full(y.shape, 8, jnp.int8)
-    for index in range(7, -1, -1):
-        first = jnp.where(views[index] == y, jnp.int8(index), first)
+    y = functools.reduce(jnp.maximum, views)
     zero = jnp.zeros((), x.dtype)
-    return jnp.maximum(y, zero), jnp.where(y > zero, first, jnp.int8(9))
+    return jnp.maximum(y, zero), jnp.where(y > zero, _first_index_in_views(views, y), jnp.int8(9))
 
 
 def _relu_max_pool_bwd(input_hw, first, g):

@@ -8,14 +8,14 @@ import dataclasses
 import math
 from pathlib import Path
 
-import jax
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxact.features import IMAGENET_MEAN, IMAGENET_STD
-from jaxact.models import act, lerobot_io, resnet
+from jaxact.models import act, attention, lerobot_io, resnet
 from jaxact.models.policy import Execution, Policy
 from jaxact.models.tensor_files import write_safetensors
 
@@ -202,7 +202,7 @@ def test_hashed_dropout_falls_back_to_flax_dropout_past_the_mask_index_limit(mon
     x = jnp.ones((4, 64))
     rngs = {"dropout": jax.random.key(3)}
     hashed = layer.apply({}, x, False, rngs=rngs)
-    monkeypatch.setattr(act, "_HASHED_DROPOUT_MAX_ELEMENTS", 100)
+    monkeypatch.setattr(attention, "MAX_MASK_ELEMENTS", 100)
     fallback = layer.apply({}, x, False, rngs=rngs)
 
     class FlaxDropout(nn.Module):  # the same module path as the fallback's, so the same rng draw
