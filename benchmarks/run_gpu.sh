@@ -16,6 +16,13 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_compilation_cache JAX_PERSISTENT_CACHE
 site=/tmp/site
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target $site .whl/*.whl || exit 1
 [ -f .whl/av-18.1.1.tar.xz ] && tar -xJf .whl/av-18.1.1.tar.xz -C $site
+# The peer for --lerobot: LeRobot 0.6.1 and what its ACT imports, as wheels in .lrw (carry it with .whl). OpenCV
+# (50 MB) stays behind: lerobot.policies imports GR00T's processor, which imports cv2 at module level; ACT never
+# calls it, so a module that fails on any use stands in for it.
+if [ -d .lrw ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target $site .lrw/*.whl || exit 1
+  [ -d .lrw/cv2 ] && cp -r .lrw/cv2 $site/
+fi
 export PYTHONPATH=$PWD:$site
 if [ -d .gl ]; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
 export MUJOCO_GL=egl
