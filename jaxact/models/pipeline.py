@@ -153,7 +153,8 @@ def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, mode
                  model_overrides: Mapping[str, Any] | None = None, train_config=None,
                  split: Sequence[float] = (0.8, 0.2, 0.0), split_seed: int = 0,
                  image_size: tuple[int, int] | None = None, backbone_weights: str | os.PathLike | None = None,
-                 cache_dir: str | None = None, resume: bool = False, progress: bool = True) -> TrainedPolicy:
+                 cache_dir: str | None = None, resume: bool = False, progress: bool = True,
+                 should_stop=None) -> TrainedPolicy:
     """Train an ACT or BC policy on a LeRobotDataset folder; save the best checkpoint's policy to ``run_dir/policy``.
 
     model_overrides: fields of ``ACTConfig`` / ``BCConfig`` (the dataset fills state/action widths and cameras).
@@ -162,6 +163,7 @@ def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, mode
     which also seeds the sample order); validation runs on the val episodes when there are any. image_size:
     (height, width) the loader resizes frames to (None: native). backbone_weights: a local torchvision
     ResNet-18 file (nothing is downloaded). cache_dir: memory-map the decoded frames there instead of RAM.
+    should_stop: ``fit``'s ``should_stop(step) -> bool`` (a time budget; resume continues the run).
     """
     from jaxact.models.train import TrainConfig, act_loss_fn, dataset_loaders, fit
 
@@ -197,7 +199,7 @@ def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, mode
         variables = init_variables(model_type, config, train_config.seed, backbone_weights, tuple(init_size))
         result = fit(train_config, loss_fn, variables, train_loader, run_dir=run_dir, val_data=val_loader,
                      norm_stats=norm_stats, model_type=model_type, model_config=config, resume=resume,
-                     progress=progress)
+                     progress=progress, should_stop=should_stop)
     finally:
         train_loader.close()
         if val_loader is not None:

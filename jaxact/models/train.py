@@ -667,6 +667,7 @@ def fit(
     resume: bool = False,
     progress: bool = True,
     on_step: Callable[[int, TrainState], None] | None = None,
+    should_stop: Callable[[int], bool] | None = None,
 ) -> FitResult:
     """Train ``config.steps`` updates (or until early stopping) and checkpoint under ``run_dir``.
 
@@ -676,6 +677,8 @@ def fit(
     resume: continue from the latest checkpoint in ``run_dir`` (exactly: step, optimizer, RNG, data order).
         Without it, a ``run_dir`` that already holds checkpoints is refused (nothing is overwritten).
     on_step: called as ``on_step(step, state)`` after every step (and its checkpoint, if any).
+    should_stop: asked ``should_stop(step)`` after every step; True checkpoints that step and returns (a time
+        budget; ``resume=True`` continues from there).
     """
     from jaxact.models.checkpoint import Checkpointer
 
@@ -780,7 +783,9 @@ def fit(
                 if (config.early_stopping_patience is not None
                         and early["evals_without_improvement"] >= config.early_stopping_patience):
                     stopped_early = True
-            if step % config.save_every == 0 or val_metrics is not None or step == config.steps or stopped_early:
+            stop_requested = should_stop is not None and bool(should_stop(step))
+            if (step % config.save_every == 0 or val_metrics is not None or step == config.steps or stopped_early
+                    or stop_requested):
                 checkpointer.save(
                     step,
                     state,
@@ -792,7 +797,7 @@ def fit(
                 bar.update(1)
             if on_step is not None:
                 on_step(step, state)
-            if stopped_early:
+            if stopped_early or stop_requested:
                 break
     finally:
         if bar is not None:
