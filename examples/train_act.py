@@ -6,12 +6,13 @@ chunk 100 executed as a 100-action queue) and training preset (AdamW lr 1e-5, ba
 checkpoint by validation MAE (raw units; the final one without a validation split) is exported as a Policy to
 ``<run-dir>/policy``.
 
-    python examples/train_act.py DATASET --run-dir runs/act --backbone-weights resnet18-f37072fd.pth
+    python examples/train_act.py DATASET --run-dir runs/act --backbone-weights imagenet
     python examples/train_act.py DATASET --run-dir runs/act --resume
     python examples/train_act.py DATASET --run-dir /tmp/smoke --steps 3 --tiny     # a CPU smoke run
 
-The ImageNet weights are not downloaded: pass torchvision's file with --backbone-weights (LeRobot starts from
-them; without it the backbone starts from torchvision's random init).
+``--backbone-weights imagenet`` starts from torchvision's ImageNet ResNet-18 as LeRobot does (downloaded once into
+$JAXACT_CACHE or ~/.cache/jaxact/weights and SHA-256 checked; a local file or URL works too); without it the
+backbone starts from torchvision's random init.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import argparse
 import json
 
 from jaxact.models.pipeline import train_policy
+from jaxact.models.weights import resolve_backbone_weights
 from jaxact.models.train import TrainConfig, add_train_arguments, split_from_args, train_config_from_args
 
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2)
@@ -35,7 +37,9 @@ def parse_args(argv=None):
     parser.add_argument("--no-vae", action="store_true", help="use_vae=False")
     parser.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("H", "W"),
                         help="resize frames (default: native resolution, as LeRobot)")
-    parser.add_argument("--backbone-weights", default=None, help="torchvision ResNet-18 .pth or .safetensors")
+    parser.add_argument("--backbone-weights", default=None,
+                        help="'imagenet' (downloaded once, hash-checked), a URL, or a torchvision ResNet-18 .pth / "
+                             ".safetensors")
     parser.add_argument("--tiny", action="store_true", help="a small transformer (CPU smoke tests)")
     return parser.parse_args(argv)
 
@@ -54,7 +58,8 @@ def main(argv=None) -> dict:
     trained = train_policy(args.dataset, args.run_dir, model_type="act", model_overrides=overrides,
                            train_config=train_config, split=split_from_args(args.split), split_seed=args.seed,
                            image_size=tuple(args.image_size) if args.image_size else None,
-                           backbone_weights=args.backbone_weights, cache_dir=args.cache_dir, resume=args.resume,
+                           backbone_weights=resolve_backbone_weights(args.backbone_weights),
+                           cache_dir=args.cache_dir, resume=args.resume,
                            progress=not args.no_progress)
     summary = trained.summary()
     print(json.dumps(summary))

@@ -4,13 +4,14 @@ Defaults are the study's: two ResNet-18 encoders (one per camera), 224x224 input
 512 -> 256 -> 6, dropout 0.1, MSE, Adam lr 1e-5, batch 32, gradient clip 10, early stopping on validation MAE,
 EMA alpha 0.5 at inference. The best checkpoint (by val MAE) is exported as a Policy to ``<run-dir>/policy``.
 
-    python examples/train_bc.py DATASET --run-dir runs/bc [--backbone-weights resnet18-f37072fd.pth]
+    python examples/train_bc.py DATASET --run-dir runs/bc [--backbone-weights imagenet]
     python examples/train_bc.py DATASET --run-dir runs/bc --chunk-size 20        # the chunked variant
     python examples/train_bc.py DATASET --run-dir runs/bc --resume              # after an interruption
     python examples/train_bc.py DATASET --run-dir /tmp/smoke --steps 3 --tiny    # a CPU smoke run
 
-The ImageNet weights are not downloaded: pass torchvision's file with --backbone-weights (without it the
-encoders start from torchvision's random init).
+``--backbone-weights imagenet`` starts both encoders from torchvision's ImageNet ResNet-18 (downloaded once into
+$JAXACT_CACHE or ~/.cache/jaxact/weights and SHA-256 checked; a local file or URL works too); without it the
+encoders start from torchvision's random init.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import argparse
 import json
 
 from jaxact.models.pipeline import train_policy
+from jaxact.models.weights import resolve_backbone_weights
 from jaxact.models.train import TrainConfig, add_train_arguments, split_from_args, train_config_from_args
 
 
@@ -30,7 +32,9 @@ def parse_args(argv=None):
     parser.add_argument("--n-action-steps", type=int, default=None, help="actions executed per chunk (default K)")
     parser.add_argument("--ema-alpha", type=float, default=None,
                         help="EMA smoothing at inference (default 0.5 for K=1, off for the chunked variant)")
-    parser.add_argument("--backbone-weights", default=None, help="torchvision ResNet-18 .pth or .safetensors")
+    parser.add_argument("--backbone-weights", default=None,
+                        help="'imagenet' (downloaded once, hash-checked), a URL, or a torchvision ResNet-18 .pth / "
+                             ".safetensors")
     parser.add_argument("--tiny", action="store_true", help="tiny encoders and head (CPU smoke tests)")
     return parser.parse_args(argv)
 
@@ -49,7 +53,8 @@ def main(argv=None) -> dict:
     trained = train_policy(args.dataset, args.run_dir, model_type="bc", model_overrides=overrides,
                            train_config=train_config_from_args(TrainConfig.bc_study(), args),
                            split=split_from_args(args.split), split_seed=args.seed, image_size=image_size,
-                           backbone_weights=args.backbone_weights, cache_dir=args.cache_dir, resume=args.resume,
+                           backbone_weights=resolve_backbone_weights(args.backbone_weights),
+                           cache_dir=args.cache_dir, resume=args.resume,
                            progress=not args.no_progress)
     summary = trained.summary()
     print(json.dumps(summary))

@@ -143,6 +143,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from jaxact.models.pipeline import train_policy
     from jaxact.models.train import TrainConfig
+    from jaxact.models.weights import resolve_backbone_weights
 
     model_overrides = parse_assignments(args.model_set, "--model-set")
     for name in ("chunk_size", "n_action_steps", "dim_model"):
@@ -160,7 +161,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     train_config = preset(**train_overrides)
     trained = train_policy(args.dataset, args.run_dir, model_type=args.model, model_overrides=model_overrides,
                            train_config=train_config, split=args.split, split_seed=args.split_seed,
-                           image_size=args.image_size, backbone_weights=args.backbone_weights,
+                           image_size=args.image_size,
+                           backbone_weights=resolve_backbone_weights(args.backbone_weights),
                            resume=args.resume, progress=not args.quiet)
     print(json.dumps(trained.summary(), indent=2))
     return 0
@@ -271,9 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--split", type=parse_split, default="0.8,0.2,0",
                        help="TRAIN,VAL,TEST fractions (sum 1) or episode counts")
     train.add_argument("--split-seed", type=int, default=0, help="seed of the episode split and the sample order")
-    train.add_argument("--backbone-weights", type=Path, default=None,
-                       help="local torchvision resnet18 .pth/.safetensors to start the backbone from (nothing is "
-                            "downloaded)")
+    train.add_argument("--backbone-weights", default=None,
+                       help="ResNet-18 start: 'imagenet' (torchvision's resnet18-f37072fd.pth, downloaded once into "
+                            "$JAXACT_CACHE or ~/.cache/jaxact/weights, SHA-256 checked), a URL, or a local "
+                            "torchvision .pth/.safetensors (default: random init)")
     train.add_argument("--model-set", action="append", default=[], metavar="FIELD=VALUE",
                        help="any ACTConfig / BCConfig field, e.g. n_encoder_layers=2 (JSON values; repeatable)")
     train.add_argument("--train-set", action="append", default=[], metavar="FIELD=VALUE",
