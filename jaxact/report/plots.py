@@ -123,8 +123,8 @@ def act_loss_figure(records: Sequence[Mapping[str, Any]], png_path: str | os.Pat
             axis.plot(steps, values, label=f"train {label}")
             _log_or_linear(axis, values)
         val_steps, val_values = _series(val, f"val_{key}")
-        if val_steps.size:
-            axis.plot(val_steps, val_values, "o-", label=f"val {label}")
+        if val_steps.size:  # validation runs without the VAE: its loss is the L1 alone
+            axis.plot(val_steps, val_values, "o-", label="val loss (L1, no KL)" if key == "loss" else f"val {label}")
         if not steps.size and not val_steps.size:
             axis.text(0.5, 0.5, "not logged (VAE off)", ha="center", va="center", transform=axis.transAxes)
         axis.set_title(label)

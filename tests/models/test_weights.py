@@ -125,3 +125,14 @@ def test_random_init_local_files_and_bad_specs(tmp_path):
         download_weights("file:///", sha256="0" * 64, cache_dir=tmp_path / "c")
     assert weights.hash_prefix_from_name("resnet18-f37072fd.pth") == "f37072fd"
     assert weights.hash_prefix_from_name("my-model-v2.pth") is None
+
+
+def test_jaxact_train_resolves_backbone_weights_before_training(tmp_path, capsys):
+    from jaxact.cli import main
+
+    dataset = Path(__file__).resolve().parents[1] / "fixtures" / "datasets" / "lerobot06_v30_h264"
+    missing = (tmp_path / "offline" / "resnet18-f37072fd.pth").as_uri()
+    assert main(["train", str(dataset), str(tmp_path / "run"), "--backbone-weights", missing]) == 1
+    err = capsys.readouterr().err
+    assert "jaxact train: error:" in err and missing in err and "download failed" in err
+    assert not (tmp_path / "run").exists()  # nothing was trained
