@@ -101,7 +101,7 @@ class StudyConfig:
     env: Any = dataclasses.field(default_factory=_study_env)
     expert: Any = dataclasses.field(default_factory=_teleop_expert)
     idle_tail_s: float | None = 1.0
-    collect_batch_size: int = 64
+    collect_batch_size: int = 32  # every world's frames are kept for writing: 32 x 501 x 2 x 240x320x3 = 7.4 GB
     video_codec: str = "libsvtav1"
     eval_episodes: int = 200
     eval_batch_size: int = 200
@@ -501,12 +501,13 @@ class Study:
         return status
 
     def _frame_cache(self, dataset: Path, run_dir: Path) -> str | None:
-        """A memory-mapped frame cache on disk when the decoded frames would not fit the loader's RAM budget."""
+        """A memory-mapped frame cache on disk when the decoded frames would not fit the loader's RAM budget
+        (``dataset_loaders``' default ``cache_budget_mb``, 8192 MiB: the 50 study demonstrations fit, 100 do not)."""
         from jaxact.data import open_dataset
 
         ds = open_dataset(dataset)
         frame_bytes = sum(int(np.prod(ds.features[key]["shape"])) for key in ds.camera_keys)
-        if ds.num_frames * frame_bytes < 6e9:
+        if ds.num_frames * frame_bytes <= 8192 * 2**20:
             return None
         return str(run_dir / "frame_cache")  # this call's decoded frames, removed after its training
 
@@ -741,8 +742,10 @@ def _rates_table(results: Mapping[str, Any], conditions: Sequence[str]) -> dict[
     return rates
 
 
-def write_report(study: Study, *, docs_page: Path | None = None, command: str | None = None) -> dict[str, Any]:
-    """results.json, results.md and figures/ in the run folder (and the docs section with ``docs_page``)."""
+def write_report(study: Study, *, docs_page: Path | None = None, command: str | None = None,
+                 bundle: Path | None = None) -> dict[str, Any]:
+    """results.json, results.md and figures/ in the run folder (and the docs section with ``docs_page``, the
+    ``write_bundle`` archive with ``bundle``)."""
     from jaxact.models.train import read_metrics
     from jaxact.report import (act_loss_figure, bc_curves_figure, data_efficiency_figure, joint_error_figure,
                                rate_table_markdown, success_figure, trajectory_figure)
@@ -799,6 +802,9 @@ def write_report(study: Study, *, docs_page: Path | None = None, command: str | 
     (out / "results.md").write_text(section)
     if docs_page is not None:
         write_docs(results, out, Path(docs_page), command=command)
+    if bundle is not None:
+        path = write_bundle(out, Path(bundle), results)
+        study.say(f"report: {path} ({path.stat().st_size / 2**20:.1f} MiB) holds the records, figures and chosen videos")
     study.say(f"report: {out / RESULTS_FILE}, {out / 'results.md'}, {len(figures)} figure(s) in {figures_dir}")
     return results
 
@@ -812,6 +818,9 @@ def _trajectories(study: Study, name: str, status: Mapping[str, Any]) -> dict | 
         with np.load(cache) as saved:
             if int(saved["training_step"]) == int(status["step"]):
                 return {int(e): (saved[f"predicted_{e}"], saved[f"demonstrated_{e}"]) for e in saved["episodes"]}
+    if not (study.train_dir(name) / "checkpoints").is_dir() or not Path(status["dataset"]).is_dir():
+        study.say(f"report: no checkpoints or dataset of {name} here (a bundle?); its trajectory figures are left out")
+        return None
     policy, _ = study.load(name)
     episodes = status["split_episodes"]["val"][:study.config.trajectory_episodes]
     trajectories = validation_trajectories(policy, status["dataset"], episodes,
@@ -976,6 +985,37 @@ def write_docs(results: Mapping[str, Any], out_dir: Path, page: Path, *, command
     return page
 
 
+# The parts of a run folder a bundle leaves out: the data, the models and their caches.
+_BUNDLE_SKIP_DIRS = {"dataset", "dataset.partial", "checkpoints", "policy", "policy.tmp", "policy.previous",
+                     "frame_cache"}
+_BUNDLE_SUFFIXES = {".json", ".jsonl", ".md", ".png", ".npz", ".csv"}
+
+
+def write_bundle(out_dir: Path, bundle: Path, results: Mapping[str, Any]) -> Path:
+    """A .tar.gz of the run folder's records, metrics, figures, trajectory caches and chosen videos (no dataset,
+    checkpoints or exported policies): unpacked into a run folder elsewhere, ``report`` (and ``--write-docs``)
+    runs there without the models."""
+    import tarfile
+
+    if not bundle.name.endswith(".tar.gz"):
+        raise StudyError(f"{bundle}: a bundle is a .tar.gz file")
+    videos = {v for picks in results.get("videos", {}).values() for v in picks["success"] + picks["failure"]}
+    members = []
+    for path in sorted(out_dir.rglob("*")):
+        relative = path.relative_to(out_dir)
+        if not path.is_file() or any(part in _BUNDLE_SKIP_DIRS for part in relative.parts[:-1]):
+            continue
+        if path.suffix in _BUNDLE_SUFFIXES or str(relative) in videos:
+            members.append(relative)
+    bundle.parent.mkdir(parents=True, exist_ok=True)
+    tmp = bundle.with_name(bundle.name + ".tmp")
+    with tarfile.open(tmp, "w:gz") as archive:
+        for relative in members:
+            archive.add(out_dir / relative, arcname=str(relative))
+    os.replace(tmp, bundle)
+    return bundle
+
+
 # ------------------------------------------------------------------------------------------------------ CLI
 def parse_stages(items: Sequence[str], policies: Sequence[str]) -> list[tuple[str, tuple[str, ...]]]:
     """['collect', 'train-act', 'eval'] -> [('collect', policies), ('train', ('act',)), ('eval', policies)]."""
@@ -1041,6 +1081,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="demonstration counts of the data-efficiency curve (default 10 25 50 100)")
     parser.add_argument("--write-docs", type=Path, default=None, metavar="PAGE",
                         help="with report: rewrite PAGE's '## Study reproduction' section from results.json")
+    parser.add_argument("--bundle", type=Path, default=None, metavar="FILE.tar.gz",
+                        help="with report: also pack the records, figures and chosen videos (no data or models) "
+                             "into one archive; unpacked into an empty folder, 'report --out FOLDER' runs there")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     return parser
 
@@ -1070,7 +1113,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       progress=not args.quiet, recipes=recipes,
                       min_train_start_s=30.0 if args.smoke else 120.0, eval_estimate_s=10.0 if args.smoke else 120.0)
         study.open_folder(argv)
-        run_stages(study, stages, docs_page=args.write_docs)
+        run_stages(study, stages, docs_page=args.write_docs, bundle=args.bundle)
     except (StudyError, OSError, ValueError) as err:
         print(f"reproduce_study: error: {err}", file=sys.stderr)
         return 1
@@ -1083,7 +1126,7 @@ def _command(argv: Sequence[str]) -> str:
 
 
 def run_stages(study: Study, stages: Sequence[tuple[str, tuple[str, ...]]], *, docs_page: Path | None = None,
-               command: str | None = None) -> None:
+               command: str | None = None, bundle: Path | None = None) -> None:
     """Run the stages in order; each one skips what the run folder already holds."""
     for stage, names in stages:
         if stage == "collect":
@@ -1097,7 +1140,7 @@ def run_stages(study: Study, stages: Sequence[tuple[str, tuple[str, ...]]], *, d
         elif stage == "data-efficiency":
             study.data_efficiency()
         elif stage == "report":
-            write_report(study, docs_page=docs_page, command=command)
+            write_report(study, docs_page=docs_page, command=command, bundle=bundle)
 
 
 if __name__ == "__main__":

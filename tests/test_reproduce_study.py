@@ -362,7 +362,11 @@ def test_the_report_writes_every_number_the_table_figures_and_the_results_page_s
     page.parent.mkdir()
     page.write_text("# Results\n\nIntro.\n\n## Study reproduction\n\nNot run yet.\n\n## From a fresh clone\n\nKept.\n")
 
-    results = m.write_report(study, docs_page=page, command="python examples/reproduce_study.py --out runs/study")
+    (study.train_dir("act") / "checkpoints" / "4").mkdir(parents=True)
+    (study.train_dir("act") / "checkpoints" / "4" / "state.json").write_text("{}")  # a model: not bundled
+    bundle = tmp_path / "out" / "study_report.tar.gz"
+    results = m.write_report(study, docs_page=page, command="python examples/reproduce_study.py --out runs/study",
+                             bundle=bundle)
 
     saved = json.loads((tmp_path / "run" / m.RESULTS_FILE).read_text())
     assert saved == json.loads(json.dumps(results))
@@ -405,6 +409,19 @@ def test_the_report_writes_every_number_the_table_figures_and_the_results_page_s
     assert (assets / "act_in_distribution_episode_000_full.mp4").is_file()
     with pytest.raises(m.StudyError, match="no such page"):
         m.write_report(study, docs_page=tmp_path / "missing.md")
+
+    # The bundle carries what the report needs, without models, to a folder elsewhere.
+    import tarfile
+
+    with tarfile.open(bundle) as archive:
+        names = archive.getnames()
+        archive.extractall(tmp_path / "elsewhere", filter="data")
+    assert "results.json" in names and "figures/act_trajectories.npz" in names and "train/act/metrics.jsonl" in names
+    assert "eval/act/in_distribution/episode_000_full.mp4" in names and not any("checkpoints" in n for n in names)
+    moved = smoke_study(tmp_path / "elsewhere", config=config, policies=("act", "bc", "act_te"))
+    again = m.collect_results(moved)
+    assert again["policies"].keys() == results["policies"].keys()
+    assert m._rates_table(again, config.conditions) == m._rates_table(results, config.conditions)
 
 
 def test_validation_trajectories_feed_every_recorded_frame_in_fixed_size_batches():
