@@ -717,7 +717,7 @@ def collect_results(study: Study) -> dict[str, Any]:
             if path.exists():
                 entry["evaluation"][condition] = read_json(path)
         results["policies"][name] = entry
-    for name in names:
+    for name in study.recipes:
         by_count = {}
         for count in sorted(study.config.de_counts):
             prefix = f"data_efficiency/n{count}"
@@ -790,7 +790,7 @@ def write_report(study: Study, *, docs_page: Path | None = None, command: str | 
         points = {int(c): v["evaluation"][condition]["full"] for c, v in by_count.items()
                   if condition in v["evaluation"]}
         if points:
-            de_points[labels.get(name, name)] = points
+            de_points[study.recipes[name].label] = points
     de_table = _data_efficiency_table(de_points) if de_points else None
     if de_points:
         figures["data_efficiency"] = str(data_efficiency_figure(de_points, figures_dir / "data_efficiency.png"))
@@ -889,7 +889,7 @@ def results_section(results: Mapping[str, Any], *, command: str | None = None, a
         "| | |", "|---|---|",
         f"| command | {command or '-'} |",
         f"| card | {', '.join(devices) or '-'} |",
-        f"| dates | {dates[0]} to {dates[-1]} ({len(calls)} call(s)) |" if dates else "| dates | - |",
+        f"| dates | {dates[0]} to {dates[-1]} ({_count(len(calls), 'call')}) |" if dates else "| dates | - |",
         f"| code | {', '.join(f'`{c}`' for c in commits) or '-'}; Python {code.get('python')}, jax {code.get('jax')}, "
         f"flax {code.get('flax')}, mujoco {code.get('mujoco')} |",
         f"| demonstrations | {config['episodes']} ({dataset.get('attempts', '?')} expert attempts), split "
@@ -919,7 +919,7 @@ def results_section(results: Mapping[str, Any], *, command: str | None = None, a
             training.get("best_val_mae") is not None) else ""
         wall = sum(c.get("wall_s", 0) for c in training.get("calls", []))
         lines.append(f"- {entry['label']}: {training['step']} updates, {state}{stop}{mae}; "
-                     f"{wall / 60:.1f} min of training over {len(training.get('calls', []))} call(s).")
+                     f"{wall / 60:.1f} min of training over {_count(len(training.get('calls', [])), 'call')}.")
     lines.append("")
 
     def link(path: str) -> str:
@@ -946,6 +946,10 @@ def results_section(results: Mapping[str, Any], *, command: str | None = None, a
     lines += [f"Every number is in the run folder's `{RESULTS_FILE}`; rerun the command to resume or extend the run.",
               ""]
     return "\n".join(lines)
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def _backbone_text(backbone: Mapping[str, Any]) -> str:
