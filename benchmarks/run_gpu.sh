@@ -3,6 +3,7 @@
 # Usage (device tool, carry [".whl", ".gl"]):  bash benchmarks/run_gpu.sh ENTRY...   (entries: the case labels below)
 #   the train ratio and predict check (H100):  train-bf16 predict train-bf16   (two same-run ratios, ~6 min cold);
 #   an A/B in the rest of a 560 s call:  profile-ab3  (AB_PARTS: act_profile parts, default "new separate_stem_pool");
+#   the study in one call (STUDY_ARGS: more flags):  study
 #   traces and sweeps:  profile-new profile-ab2 attn-blocks sim-profile (docs/benchmarks.md: the current figures)
 # Each benchmark prints one JSON line; all of them are appended to $OUT/results.jsonl, logs to $OUT/*.log.
 set -uo pipefail
@@ -16,13 +17,9 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_compilation_cache JAX_PERSISTENT_CACHE
 site=/tmp/site
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target $site .whl/*.whl || exit 1
 [ -f .whl/av-18.1.1.tar.xz ] && tar -xJf .whl/av-18.1.1.tar.xz -C $site
-# The peer for --lerobot: LeRobot 0.6.1 and what its ACT imports, as wheels in .lrw (carry it with .whl). OpenCV
-# (50 MB) stays behind: lerobot.policies imports GR00T's processor, which imports cv2 at module level; ACT never
-# calls it, so a module that fails on any use stands in for it.
-if [ -d .lrw ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target $site .lrw/*.whl || exit 1
-  [ -d .lrw/cv2 ] && cp -r .lrw/cv2 $site/
-fi
+# The peer for --lerobot: LeRobot 0.6.1 and those of its imports the image lacks (torch, torchvision, OpenCV and
+# huggingface_hub are there), as wheels in .lrw (carry it with .whl).
+[ -d .lrw ] && { python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target $site .lrw/*.whl || exit 1; }
 export PYTHONPATH=$PWD:$site
 if [ -d .gl ]; then for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; fi
 export MUJOCO_GL=egl
@@ -75,6 +72,11 @@ for what in "$@"; do case $what in
   train-unfused) run train_step_unfused timeout 170 python3 benchmarks/train_step.py --dtypes bfloat16 --unfused-attention --no-predict ;;
   train-stems) run train_step timeout 260 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16
                run train_step_direct_stem timeout 100 python3 benchmarks/train_step.py --dtypes bfloat16 --stem direct --no-predict ;;
+  study)  # issue 17's study in one call: collect, train ACT for what the budget allows, evaluate, report + bundle
+    left=$((570 - SECONDS))
+    run study timeout $left python3 examples/reproduce_study.py collect train-act eval-act report --policies act \
+        --out /tmp/study --time-budget-s $((left - 20)) --allow-partial ${STUDY_ARGS:-} --bundle "$OUT/study_bundle.tar.gz"
+    cp /tmp/study/results.json /tmp/study/results.md "$OUT/" 2>/dev/null ;;
   tests)  run tests timeout 300 python3 -m pytest -q -x -p no:cacheprovider tests/models tests/sim/test_render.py ;;
 esac; done
 ls -la "$OUT"
