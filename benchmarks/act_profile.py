@@ -90,8 +90,11 @@ def _setup(args, root: Path):
     extra = TINY if args.tiny else {}
     config = act.ACTConfig(state_dim=6, action_dim=6, image_keys=CAMERA_KEYS,
                            image_shapes=(args.image_size, args.image_size), compute_dtype=args.dtype, **extra)
-    norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
-                                     "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
+    dataset_stats = {"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
+                     "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}
+    # The baseline code (--baseline-root) predates the model interface (act.init / act.loss).
+    make_stats = getattr(act, "dataset_norm_stats", None) or getattr(act, "act_norm_stats")
+    norm_stats = make_stats(dataset_stats, config)
     rng = np.random.default_rng(0)
     s = config.chunk_size
     batch = {"observation.state": rng.normal(0, 30, (args.batch, 6)).astype(np.float32),
@@ -211,6 +214,21 @@ def _pad_sum_max_pool_bwd(resnet):
     return backward
 
 
+def _model(act, train, config, norm_stats):
+    """(variables, loss_fn) of ACT: the model interface, or the older code's init_act / act_loss_fn."""
+    import functools
+
+    import jax
+
+    if hasattr(act, "init_act"):
+        params, constants = act.init_act(jax.random.key(0), config)
+        return {"params": params, "constants": constants}, train.act_loss_fn(config, norm_stats)
+    from jaxact.models.normalize import with_norm_stats
+
+    variables = with_norm_stats(act.init(jax.random.key(0), config), norm_stats)
+    return variables, functools.partial(act.loss, config=config)
+
+
 def run_train_step(args, part: str) -> dict:
     root = Path(args.baseline_root) if part == "baseline" else REPO
     jax, act, resnet, train, config, norm_stats, host_batch = _setup(args, root)
@@ -255,8 +273,8 @@ def run_train_step(args, part: str) -> dict:
                 super().__post_init__()
 
         act.MultiheadAttention = NoProbabilityDropout
-    params, constants = act.init_act(jax.random.key(0), config)
-    loss_fn = train.act_loss_fn(config, norm_stats)
+    variables, loss_fn = _model(act, train, config, norm_stats)
+    params = variables["params"]
     if part == "flat_params":
         params, loss_fn = flat_parameters(train, params, loss_fn)
     train_config = train.TrainConfig.act_study(compute_dtype=args.dtype, batch_size=args.batch)
@@ -271,7 +289,7 @@ def run_train_step(args, part: str) -> dict:
             return new_state, {**metrics, "param_norm": train.global_norm(new_state.params)}
 
         step.jitted = jax.jit(step_with_param_norm, donate_argnums=(0,))
-    state = step.place_state(train.create_train_state({"params": params, "constants": constants}, optimizer, 0))
+    state = step.place_state(train.create_train_state({**variables, "params": params}, optimizer, 0))
     batch = step.place_batch(host_batch)
     start = time.perf_counter()
     compiled = step.jitted.lower(state, batch).compile()
@@ -340,7 +358,8 @@ def run_parts(args) -> dict:
     import jax.numpy as jnp
 
     dtype = jnp.dtype(args.dtype)
-    params, constants = act.init_act(jax.random.key(0), config)
+    variables = act.init(jax.random.key(0), config)
+    params, constants = variables["params"], variables["constants"]
     backbone = {"params": jax.tree.map(lambda x: x.astype(dtype), params["backbone"]),
                 "constants": constants["backbone"]}
     images = jnp.asarray(np.concatenate([host_batch[k] for k in CAMERA_KEYS]), jnp.uint8)

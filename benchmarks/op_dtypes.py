@@ -22,9 +22,8 @@ import json
 import jax
 import numpy as np
 
-from jaxact.models import act
 from jaxact.models.train import create_train_state
-from train_step import benchmark_config, benchmark_train_step, make_batch
+from train_step import benchmark_config, benchmark_train_step, benchmark_variables, make_batch
 
 
 def _sub_jaxprs(params):
@@ -66,8 +65,7 @@ def main(argv=None) -> None:
     image_size = tuple(args.image_size)
     config, norm_stats = benchmark_config(image_size, args.tiny, args.dtype)
     step, optimizer = benchmark_train_step(config, norm_stats, args.dtype, args.batch, num_devices=1)
-    state = jax.eval_shape(lambda: create_train_state(
-        dict(zip(("params", "constants"), act.init_act(jax.random.key(0), config))), optimizer, seed=0))
+    state = jax.eval_shape(lambda: create_train_state(benchmark_variables(config, norm_stats), optimizer, seed=0))
     batch = make_batch(np.random.default_rng(0), config, args.batch, image_size)
     counts, gflops = collections.Counter(), collections.Counter()
     count_ops(jax.make_jaxpr(step.jitted)(state, batch).jaxpr, counts, gflops)

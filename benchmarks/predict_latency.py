@@ -34,12 +34,12 @@ def main(argv=None) -> int:
 
     import jax
 
-    from jaxact.models import act
+    from jaxact.models import act, registry
 
     image_size = (48, 64) if args.tiny else (480, 640)
     config, norm_stats = benchmark_config(image_size, args.tiny)
     config = dataclasses.replace(config, compute_dtype=args.dtype)
-    params, constants = act.init_act(jax.random.key(0), config)
+    variables = act.init(jax.random.key(0), config)
     obs = {k: v for k, v in make_batch(np.random.default_rng(1), config, 1, image_size).items()
            if k.startswith("observation.")}
 
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
         act.CUDNN_ATTENTION_MIN_BATCH = 1 if variant == "cudnn" else default_min_batch
         act._use_cudnn_attention = (lambda q, k, key_mask: False) if variant == "xla" else recording
         decisions.clear()
-        policy = act.make_act_policy(config, params, constants, norm_stats)
+        policy = registry.build_policy("act", config, variables, norm_stats)
         results[variant] = predict_latencies(policy, obs, args.calls)
         line = {"benchmark": "predict_latency", "variant": variant, "dtype": args.dtype, **results[variant],
                 "cudnn_decisions": dict(decisions) if variant != "xla" else "forced off",

@@ -133,19 +133,20 @@ def cpu_throughput(replay, render: bool, height: int, width: int, min_steps: int
 
 def act_eval(episodes: int, batch_size: int, height: int, width: int, tiny: bool = False, devices: int = 1):
     """Wall time of ``evaluate`` for an ACT policy (LeRobot defaults, random init) over rendered episodes."""
-    from jaxact.models.act import ACTConfig, init_act, make_act_policy
+    from jaxact.models import act, registry
+    from jaxact.models.act import ACTConfig
     from jaxact.sim import evaluate
 
     small = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=1, n_vae_encoder_layers=1,
                  chunk_size=10, n_action_steps=10) if tiny else {}
     config = ACTConfig(image_keys=("observation.images.top", "observation.images.wrist"),
                        image_shapes=((height, width), (height, width)), state_dim=6, action_dim=6, **small)
-    params, constants = init_act(jax.random.PRNGKey(0), config)
+    variables = act.init(jax.random.PRNGKey(0), config)
     stats = {k: {"mean": np.zeros(s, np.float32), "std": np.ones(s, np.float32)}
              for k, s in (("observation.state", 6), ("action", 6))}
     for key in config.image_keys:
         stats[key] = {"mean": np.full((3, 1, 1), 0.45, np.float32), "std": np.full((3, 1, 1), 0.225, np.float32)}
-    policy = make_act_policy(config, params, constants, stats)
+    policy = registry.build_policy("act", config, variables, stats)
     env_config = EnvConfig(top_size_hw=(height, width), wrist_size_hw=(height, width))
     start = time.perf_counter()
     result = evaluate(policy, num_episodes=episodes, batch_size=batch_size, env_config=env_config, devices=devices)

@@ -100,21 +100,36 @@ def benchmark_config(image_size: tuple[int, int], tiny: bool, dtype: str = "floa
     config = act.ACTConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, image_keys=CAMERA_KEYS,
                            image_shapes=(image_size, image_size), compute_dtype=dtype,
                            **(TINY_OVERRIDES if tiny else {}))
-    norm_stats = act.act_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
+    norm_stats = act.dataset_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
                                      "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
     return config, norm_stats
 
 
 def benchmark_train_step(config, norm_stats: dict, dtype: str, global_batch: int, num_devices: int):
     """(step, optimizer) of the study's ACT recipe in ``dtype``, data parallel over the first ``num_devices``."""
+    import functools
+
     import jax
     from jax.sharding import Mesh
 
-    from jaxact.models.train import DATA_AXIS, TrainConfig, act_loss_fn, make_optimizer, make_train_step
+    from jaxact.models import act
+    from jaxact.models.train import DATA_AXIS, TrainConfig, make_optimizer, make_train_step
 
+    del norm_stats  # in the variables (benchmark_variables)
     mesh = Mesh(np.asarray(jax.local_devices()[:num_devices]), (DATA_AXIS,))
     optimizer = make_optimizer(TrainConfig.act_study(compute_dtype=dtype, batch_size=global_batch))
-    return make_train_step(act_loss_fn(config, norm_stats), optimizer, mesh=mesh, compute_dtype=dtype), optimizer
+    loss_fn = functools.partial(act.loss, config=config)
+    return make_train_step(loss_fn, optimizer, mesh=mesh, compute_dtype=dtype), optimizer
+
+
+def benchmark_variables(config, norm_stats: dict) -> dict:
+    """Random ACT variables of ``config`` with ``norm_stats`` attached."""
+    import jax
+
+    from jaxact.models import act
+    from jaxact.models.normalize import with_norm_stats
+
+    return with_norm_stats(act.init(jax.random.key(0), config), norm_stats)
 
 
 def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -> dict:
@@ -125,9 +140,9 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -
 
     devices = jax.local_devices()[:num_devices]
     cfg = dataclasses.replace(config, compute_dtype=dtype)
-    params, constants = act.init_act(jax.random.key(0), cfg)
+    variables = benchmark_variables(cfg, norm_stats)
     step, optimizer = benchmark_train_step(cfg, norm_stats, dtype, args.batch * num_devices, num_devices)
-    state = step.place_state(create_train_state({"params": params, "constants": constants}, optimizer, seed=0))
+    state = step.place_state(create_train_state(variables, optimizer, seed=0))
     rng = np.random.default_rng(0)
     batch = step.place_batch(make_batch(rng, cfg, args.batch * num_devices, args.image_size))
 
@@ -162,7 +177,7 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -
     result["num_devices"] = num_devices
     if not args.no_predict and num_devices == min(args.devices):
         try:  # the train-step figures above stand even if inference fails on this stack
-            result.update(bench_predict(args, cfg, params, constants, norm_stats))
+            result.update(bench_predict(args, cfg, variables, norm_stats))
         except Exception as err:
             result["predict_error"] = f"{type(err).__name__}: {str(err)[:400]}"
     return result
@@ -192,10 +207,10 @@ def predict_latencies(policy, obs: dict, calls: int) -> dict:
                 lambda: policy._jit_chunk(policy.params, device_obs).block_until_ready(), calls)}
 
 
-def bench_predict(args, cfg, params, constants, norm_stats) -> dict:
-    from jaxact.models import act
+def bench_predict(args, cfg, variables, norm_stats) -> dict:
+    from jaxact.models import registry
 
-    policy = act.make_act_policy(cfg, params, constants, norm_stats)
+    policy = registry.build_policy("act", cfg, variables, norm_stats)
     rng = np.random.default_rng(1)
     obs = {k: v for k, v in make_batch(rng, cfg, 1, args.image_size).items() if k.startswith("observation.")}
     latencies = predict_latencies(policy, obs, args.predict_calls)

@@ -1,23 +1,22 @@
 """ACT (Action Chunking with Transformers) in Flax linen, numerically equal to LeRobot 0.6.1's ``ACTPolicy``.
 
 The forward pass follows LeRobot's ``policies/act/modeling_act.py`` (checked against its outputs, see
-tests/models/test_lerobot_io.py): a ResNet-18 with frozen BatchNorm shared across cameras (NHWC), DETR 2-D sine embeddings for image tokens, a
-CVAE encoder over ``[cls, state, actions]`` masked by ``action_is_pad``, a post-norm transformer encoder and a
-decoder whose final LayerNorm is always applied, and an L1 + ``kl_weight`` * KL loss.
+tests/models/test_lerobot_io.py): a ResNet-18 with frozen BatchNorm shared across cameras (NHWC), DETR 2-D sine
+embeddings for image tokens, a CVAE encoder over ``[cls, state, actions]`` masked by ``action_is_pad``, a post-norm
+transformer encoder and a decoder whose final LayerNorm is always applied, and an L1 + ``kl_weight`` * KL loss.
 
-Variables are split in two pytrees, both passed explicitly:
+The model interface every jaxact model module provides (:mod:`jaxact.models.registry`)::
 
-* ``params``: everything trainable (a plain nested dict, the Flax ``"params"`` collection);
-* ``constants``: what LeRobot keeps as buffers (FrozenBN statistics, the VAE's 1-D sine table), never trained.
+    variables = init(rng, config)                               # {"params", "constants"}
+    variables = with_norm_stats(variables, dataset_norm_stats(loader.norm_stats, config))  # + "norm_stats"
+    loss, metrics = loss(variables, batch, rng, train, config=config)
+    chunk = chunk(variables, obs, config=config)                # (B, chunk_size, A) raw units
 
-Batches and observations carry raw units (LeRobot keys); normalisation happens inside, from ``norm_stats``
-(``{feature: {"mean": ..., "std": ...}}``, LeRobot's MEAN_STD with ``+1e-8``; images use ImageNet statistics by
-default, see :func:`act_norm_stats`). The pure entry points::
-
-    params, constants = init_act(rng, config)                     # or lerobot_io.read_lerobot(path)
-    loss, metrics = act_loss(params, batch, rng, config, constants=constants, norm_stats=norm_stats)
-    chunk = act_chunk(params, config, norm_stats, obs, constants=constants)    # (B, chunk_size, A) raw units
-    policy = make_act_policy(config, params, constants, norm_stats)           # jaxact.models.policy.Policy
+Variables: ``params`` (everything trainable), ``constants`` (what LeRobot keeps as buffers: FrozenBN statistics,
+the VAE's 1-D sine table; never trained) and ``norm_stats`` (mean/std per feature, :mod:`jaxact.models.normalize`).
+Batches and observations carry raw units (LeRobot keys); normalisation happens inside (LeRobot's MEAN_STD with
+``+1e-8``; cameras use ImageNet statistics by default, see :func:`dataset_norm_stats`). LeRobot checkpoints are read
+and written by :mod:`jaxact.models.lerobot_io`, above this module.
 """
 
 from __future__ import annotations
@@ -26,9 +25,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import math
-import os
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import flax.linen as nn
@@ -38,37 +35,31 @@ import numpy as np
 
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, IMAGENET_MEAN, IMAGENET_STD, OBS_STATE
 from jaxact.models import attention
-from jaxact.models.policy import (
-    NORM_EPS,
-    Execution,
-    Policy,
-    PolicySpec,
-    dataclass_from_dict,
-    register_policy_builder,
-)
-from jaxact.models.resnet import CONSTANTS, ResNet18, load_torchvision_resnet18
+from jaxact.models.normalize import normalize, stats_of, unit_float_image, unnormalize
+from jaxact.models.policy import Execution, dataclass_from_dict
+from jaxact.models.resnet import CONSTANTS, ResNet18
 
 __all__ = [
+    "MODEL_TYPE",
+    "Config",
     "ACTConfig",
     "ACTConfigError",
     "ACT",
     "OBS_ENV_STATE",
-    "init_act",
+    "init",
+    "loss",
+    "chunk",
+    "dataset_norm_stats",
+    "execution",
+    "config_for_dataset",
     "act_apply",
-    "act_loss",
-    "act_chunk",
-    "act_norm_stats",
     "normalize_inputs",
-    "normalize_action",
-    "unnormalize_action",
     "sine_table_1d",
     "sine_embedding_2d",
-    "make_act_policy",
     "count_params",
-    "load_lerobot",
-    "save_lerobot",
 ]
 
+MODEL_TYPE = "act"
 OBS_ENV_STATE = "observation.environment_state"
 LAYER_NORM_EPS = 1e-5  # torch's nn.LayerNorm default (Flax's is 1e-6)
 _NORM_MODES = ("MEAN_STD", "IDENTITY")
@@ -219,20 +210,6 @@ class ACTConfig:
             raise
         except ValueError as err:
             raise ACTConfigError(str(err)) from None
-
-    # ---- LeRobot config.json ----
-    @classmethod
-    def from_lerobot_json(cls, path_or_dict: str | os.PathLike | Mapping[str, Any]) -> "ACTConfig":
-        """Read LeRobot's ``config.json`` (``"type": "act"``, input/output_features, normalization_mapping)."""
-        from jaxact.models import lerobot_io
-
-        return lerobot_io.config_from_lerobot(path_or_dict)
-
-    def to_lerobot_json(self) -> dict:
-        """The dict LeRobot 0.6.1 writes as ``config.json`` for this config (draccus field names)."""
-        from jaxact.models import lerobot_io
-
-        return lerobot_io.config_to_lerobot(self)
 
 
 # -------------------------------------------------------------------------------------- positional tables
@@ -701,18 +678,18 @@ class ACT(nn.Module):
         return actions, mu, log_sigma_x2
 
 
-def init_act(rng: jax.Array, config: ACTConfig, backbone_weights: str | os.PathLike | None = None,
-             image_size: tuple[int, int] = (64, 64)) -> tuple[dict, dict]:
-    """(params, constants) with LeRobot's init in distribution; the backbone from a local torchvision file if given.
+def init(rng: jax.Array, config: ACTConfig, *, backbone: Mapping[str, Any] | None = None) -> dict:
+    """Variables ``{"params", "constants"}`` with LeRobot's init in distribution.
 
-    ``config.pretrained_backbone_weights`` only names the torchvision weights (for LeRobot's config.json);
-    nothing is downloaded: pass the file (``resnet18-f37072fd.pth`` or ``.safetensors``) as ``backbone_weights``.
-    Parameter shapes do not depend on the image size, so a small dummy ``image_size`` is used.
+    ``backbone``: ResNet-18 variables ``{"params", "constants"}`` that replace the random backbone (e.g.
+    ``torchvision_io.load_torchvision_resnet18(path)``; ``config.pretrained_backbone_weights`` only names the
+    torchvision weights for LeRobot's config.json). Parameter shapes do not depend on the image size, so a small
+    dummy image is used. Add the statistics with :func:`jaxact.models.normalize.with_norm_stats`.
     """
-    if backbone_weights is not None and not config.image_keys:
-        raise ACTConfigError(f"backbone_weights={str(backbone_weights)!r} given but the config has no cameras")
+    if backbone is not None and not config.image_keys:
+        raise ACTConfigError("act.init: a backbone was given but the config has no cameras")
     model = ACT(config)
-    batch = 1
+    batch, image_size = 1, (64, 64)
     state = jnp.zeros((batch, config.state_dim), jnp.float32)
     images = tuple(jnp.zeros((batch, *image_size, 3), jnp.float32) for _ in config.image_keys)
     env = jnp.zeros((batch, config.env_state_dim), jnp.float32) if config.env_state_dim else None
@@ -722,67 +699,52 @@ def init_act(rng: jax.Array, config: ACTConfig, backbone_weights: str | os.PathL
         {"params": param_rng, "dropout": dropout_rng, "latent": latent_rng}, state, images, env, action, None)
     params = dict(variables["params"])
     constants = dict(variables.get(CONSTANTS, {}))
-    if backbone_weights is not None:
-        backbone = load_torchvision_resnet18(backbone_weights)
+    if backbone is not None:
         params["backbone"] = backbone["params"]
         constants["backbone"] = backbone[CONSTANTS]
-    return params, constants
+    return {"params": params, CONSTANTS: constants}
 
 
 def count_params(config: ACTConfig) -> int:
     """Trainable parameters of ``config`` (51,597,190 for LeRobot's default with 6-D state and action)."""
-    shapes = jax.eval_shape(lambda key: init_act(key, config)[0], jax.random.key(0))
+    shapes = jax.eval_shape(lambda key: init(key, config)["params"], jax.random.key(0))
     return int(sum(np.prod(leaf.shape) for leaf in jax.tree.leaves(shapes)))
 
 
 # ---------------------------------------------------------------------------------------- normalisation
 
 
-def _stat(norm_stats: Mapping, key: str, name: str, to_channels_last: bool = False):
-    value = jnp.asarray(norm_stats[key][name], jnp.float32)
-    return value.reshape(-1) if to_channels_last else value
-
-
-def _normalize(x, norm_stats: Mapping | None, key: str, mode: str, channels_last: bool = False):
-    """LeRobot's normaliser for one feature: MEAN_STD (x - mean) / (std + 1e-8); IDENTITY or no stats: x."""
-    if mode == "IDENTITY" or norm_stats is None or key not in norm_stats:
+def _normalized(x, variables, key: str, mode: str, channels_last: bool = False):
+    """LeRobot's normaliser for one feature: MEAN_STD (x - mean) / (std + 1e-8) from the variables; IDENTITY: x."""
+    if mode == "IDENTITY":
         return x
-    mean = _stat(norm_stats, key, "mean", channels_last)
-    std = _stat(norm_stats, key, "std", channels_last)
-    return (x - mean) / (std + NORM_EPS)
+    return normalize(x, stats_of(variables, key, "ACT"), channels_last=channels_last)
 
 
-def normalize_inputs(config: ACTConfig, norm_stats: Mapping | None, obs: Mapping[str, Any]):
+def normalize_inputs(variables, obs: Mapping[str, Any], *, config: ACTConfig):
     """(state, images tuple (NHWC, float in [0, 1] -> normalised), env_state or None) from raw observations.
 
-    uint8 images are divided by 255 first. Image statistics may be (3,), (3, 1, 1) (LeRobot's) or (1, 1, 3).
+    Images uint8 or float in [0, 1]; image statistics may be (3,), (3, 1, 1) (LeRobot's) or (1, 1, 3).
     """
-    state = _normalize(jnp.asarray(obs[OBS_STATE], jnp.float32), norm_stats, OBS_STATE, config.norm_mode("STATE"))
-    images = []
-    for key in config.image_keys:
-        image = jnp.asarray(obs[key])
-        image = image.astype(jnp.float32) / 255.0 if image.dtype == jnp.uint8 else image.astype(jnp.float32)
-        images.append(_normalize(image, norm_stats, key, config.norm_mode("VISUAL"), channels_last=True))
+    state = _normalized(jnp.asarray(obs[OBS_STATE], jnp.float32), variables, OBS_STATE, config.norm_mode("STATE"))
+    images = tuple(_normalized(unit_float_image(obs[key]), variables, key, config.norm_mode("VISUAL"),
+                               channels_last=True) for key in config.image_keys)
     env = None
     if config.env_state_dim:
-        env = _normalize(jnp.asarray(obs[OBS_ENV_STATE], jnp.float32), norm_stats, OBS_ENV_STATE,
-                         config.norm_mode("ENV"))
-    return state, tuple(images), env
+        env = _normalized(jnp.asarray(obs[OBS_ENV_STATE], jnp.float32), variables, OBS_ENV_STATE,
+                          config.norm_mode("ENV"))
+    return state, images, env
 
 
-def normalize_action(config: ACTConfig, norm_stats: Mapping | None, action):
-    return _normalize(jnp.asarray(action, jnp.float32), norm_stats, ACTION, config.norm_mode("ACTION"))
-
-
-def unnormalize_action(config: ACTConfig, norm_stats: Mapping | None, action):
+def _unnormalized_action(action, variables, config: ACTConfig):
     """LeRobot's unnormaliser: x * std + mean (no epsilon)."""
-    if config.norm_mode("ACTION") == "IDENTITY" or norm_stats is None or ACTION not in norm_stats:
+    if config.norm_mode("ACTION") == "IDENTITY":
         return action
-    return action * _stat(norm_stats, ACTION, "std") + _stat(norm_stats, ACTION, "mean")
+    return unnormalize(action, stats_of(variables, ACTION, "ACT"))
 
 
-def act_norm_stats(dataset_stats: Mapping[str, Mapping[str, Any]], config: ACTConfig,
-                   use_imagenet_stats: bool = True) -> dict[str, dict[str, np.ndarray]]:
+def dataset_norm_stats(dataset_stats: Mapping[str, Mapping[str, Any]], config: ACTConfig,
+                       use_imagenet_stats: bool = True) -> dict[str, dict[str, np.ndarray]]:
     """The statistics ACT normalises with, from a dataset's (or loader's) ``{feature: {stat: array}}``.
 
     State and action take the dataset's mean/std; cameras take ImageNet's (shape (3, 1, 1), as LeRobot's
@@ -813,14 +775,6 @@ def act_norm_stats(dataset_stats: Mapping[str, Mapping[str, Any]], config: ACTCo
     return out
 
 
-def _device_stats(norm_stats: Mapping | None) -> dict | None:
-    """Only mean/std as float32 arrays: the part of the statistics the model reads (a small pytree)."""
-    if norm_stats is None:
-        return None
-    return {key: {name: jnp.asarray(stats[name], jnp.float32) for name in ("mean", "std") if name in stats}
-            for key, stats in norm_stats.items()}
-
-
 # ----------------------------------------------------------------------------------------- pure functions
 
 
@@ -844,29 +798,32 @@ def act_apply(params, constants, config: ACTConfig, state, images, env_state=Non
                              action_is_pad, train=train, latent_noise=latent_noise, rngs=rngs)
 
 
-def act_loss(params, batch: Mapping[str, Any], rng: jax.Array, config: ACTConfig, train: bool = True, *,
-             constants, norm_stats, l1_reduction: str | None = None, latent_noise=None):
+def loss(variables, batch: Mapping[str, Any], rng: jax.Array, train: bool = True, *, config: ACTConfig,
+         l1_reduction: str | None = None, latent_noise=None):
     """(loss, metrics) of a raw-unit batch, as LeRobot's ``ACTPolicy.forward``.
 
-    batch: ``observation.state`` (B, Ds), ``observation.images.<cam>`` (B, H, W, 3) uint8 or [0, 1] float,
-    ``action`` (B, S, A), ``action_is_pad`` (B, S) bool (all False if absent), [``observation.environment_state``].
-    L1 over valid (non-padded) elements (``l1_reduction="valid"``, LeRobot >= 0.6: sum / max(1, A * #valid)) or
-    the mean over all B*S*A (``"mean"``, <= 0.5); plus ``kl_weight`` * KL (summed over the latent, averaged over
-    the batch) when the VAE ran (``train and use_vae``). metrics: ``l1_loss``, ``loss`` and, with the VAE,
-    ``kld_loss``. ``latent_noise`` (B, L) replaces the epsilon drawn from ``rng`` (to replay a reference run). ``params`` is the trainable tree only, so ``jax.grad(act_loss, has_aux=True)`` gives its grads.
+    variables: ``{"params", "constants", "norm_stats"}``; ``jax.grad`` of ``loss`` over ``variables["params"]``
+    gives the trainable gradients. batch: ``observation.state`` (B, Ds), ``observation.images.<cam>`` (B, H, W, 3)
+    uint8 or [0, 1] float, ``action`` (B, S, A), ``action_is_pad`` (B, S) bool (all False if absent),
+    [``observation.environment_state``]. L1 over valid (non-padded) elements (``l1_reduction="valid"``, LeRobot
+    >= 0.6: sum / max(1, A * #valid)) or the mean over all B*S*A (``"mean"``, <= 0.5); plus ``kl_weight`` * KL
+    (summed over the latent, averaged over the batch) when the VAE ran (``train and use_vae``). metrics:
+    ``l1_loss``, ``loss``, with the VAE ``kld_loss``, and in eval mode ``mae``: the raw-unit mean absolute error of
+    the predicted chunk over valid elements (early stopping reads it). ``latent_noise`` (B, L) replaces the epsilon
+    drawn from ``rng`` (to replay a reference run).
     """
     reduction = l1_reduction or config.l1_reduction
     if reduction not in ("valid", "mean"):
-        raise ValueError(f"act_loss: l1_reduction={reduction!r}; expected 'valid' or 'mean'")
-    stats = _device_stats(norm_stats)
-    state, images, env = normalize_inputs(config, stats, batch)
-    target = normalize_action(config, stats, batch[ACTION])
+        raise ValueError(f"act.loss: l1_reduction={reduction!r}; expected 'valid' or 'mean'")
+    state, images, env = normalize_inputs(variables, batch, config=config)
+    actions = jnp.asarray(batch[ACTION], jnp.float32)
+    target = _normalized(actions, variables, ACTION, config.norm_mode("ACTION"))
     if target.shape[1:] != (config.chunk_size, config.action_dim):
         raise ValueError(f"batch[{ACTION!r}] has shape {tuple(target.shape)}; expected "
                          f"(B, {config.chunk_size}, {config.action_dim})")
     is_pad = jnp.asarray(batch[ACTION_IS_PAD], bool) if ACTION_IS_PAD in batch else jnp.zeros(target.shape[:2], bool)
-    predicted, mu, log_sigma_x2 = act_apply(params, constants, config, state, images, env, target, is_pad,
-                                            train=train, rng=rng, latent_noise=latent_noise)
+    predicted, mu, log_sigma_x2 = act_apply(variables["params"], variables.get(CONSTANTS, {}), config, state, images,
+                                            env, target, is_pad, train=train, rng=rng, latent_noise=latent_noise)
     valid = (~is_pad)[..., None].astype(jnp.float32)
     error = jnp.abs(target - predicted) * valid
     if reduction == "valid":
@@ -874,63 +831,53 @@ def act_loss(params, batch: Mapping[str, Any], rng: jax.Array, config: ACTConfig
     else:
         l1 = error.mean()
     metrics = {"l1_loss": l1}
-    loss = l1
+    total = l1
     if mu is not None:
         kld = (-0.5 * (1.0 + log_sigma_x2 - mu**2 - jnp.exp(log_sigma_x2))).sum(-1).mean()
         metrics["kld_loss"] = kld
-        loss = l1 + config.kl_weight * kld
-    metrics["loss"] = loss
-    return loss, metrics
+        total = l1 + config.kl_weight * kld
+    metrics["loss"] = total
+    if not train:  # the eval pass predicts what chunk() does (latent 0, no dropout): its raw-unit error
+        raw = _unnormalized_action(predicted, variables, config)
+        count = jnp.maximum(1.0, valid.sum() * config.action_dim)
+        metrics["mae"] = jnp.sum(jnp.abs(raw - actions) * valid) / count
+    return total, metrics
 
 
-def act_chunk(params, config: ACTConfig, norm_stats, obs: Mapping[str, Any], *, constants) -> jax.Array:
+def chunk(variables, obs: Mapping[str, Any], *, config: ACTConfig) -> jax.Array:
     """(B, chunk_size, A) raw-unit action chunk (eval mode: latent 0, no dropout), as LeRobot's preprocessor ->
     ``predict_action_chunk`` -> postprocessor. ``obs``: raw state (B, Ds), images (B, H, W, 3) uint8 or [0, 1]."""
-    stats = _device_stats(norm_stats)
-    state, images, env = normalize_inputs(config, stats, obs)
-    actions, _, _ = act_apply(params, constants, config, state, images, env, train=False)
-    return unnormalize_action(config, stats, actions)
+    state, images, env = normalize_inputs(variables, obs, config=config)
+    actions, _, _ = act_apply(variables["params"], variables.get(CONSTANTS, {}), config, state, images, env,
+                              train=False)
+    return _unnormalized_action(actions, variables, config)
 
 
-# ------------------------------------------------------------------------------------------------- policy
+# ------------------------------------------------------------------------------------- model interface
 
 
-def make_act_policy(config: ACTConfig, params, constants, norm_stats, execution: Execution | None = None) -> Policy:
-    """A :class:`jaxact.models.policy.Policy` for ACT. Its variables pytree is
-    ``{"params", "constants", "norm_stats"}`` (norm stats: mean/std arrays); ``execution`` defaults to the config's
-    (``n_action_steps`` queue, or temporal ensembling when ``temporal_ensemble_coeff`` is set)."""
-    if execution is None:
-        execution = Execution(n_action_steps=config.n_action_steps,
-                              temporal_ensemble_coeff=config.temporal_ensemble_coeff)
-    variables = {"params": params, CONSTANTS: constants, "norm_stats": _device_stats(norm_stats)}
-
-    def chunk_fn(v, obs):
-        return act_chunk(v["params"], config, v["norm_stats"], obs, constants=v[CONSTANTS])
-
-    spec = PolicySpec(image_keys=config.image_keys, state_dim=config.state_dim, action_dim=config.action_dim,
-                      chunk_size=config.chunk_size)
-    full_stats = {k: {n: np.asarray(v) for n, v in s.items()} for k, s in norm_stats.items()}
-    return Policy(chunk_fn, variables, spec, execution, model_type="act", model_config=config, norm_stats=full_stats)
+Config = ACTConfig
 
 
-def _build_from_saved(model_config: Mapping, variables, norm_stats, execution: Execution) -> Policy:
-    config = ACTConfig.from_dict(model_config, source="policy.json model_config")
-    return make_act_policy(config, variables["params"], variables.get(CONSTANTS, {}), norm_stats, execution)
+def execution(config: ACTConfig) -> Execution:
+    """How ACT runs its chunks: the ``n_action_steps`` queue, or temporal ensembling when
+    ``temporal_ensemble_coeff`` is set."""
+    return Execution(n_action_steps=config.n_action_steps, temporal_ensemble_coeff=config.temporal_ensemble_coeff)
 
 
-register_policy_builder("act", _build_from_saved)
+def config_for_dataset(base: Mapping[str, Any], overrides: Mapping[str, Any], *,
+                       camera_shapes: Mapping[str, tuple[int, int]], backbone_weights=None) -> ACTConfig:
+    """The config for a dataset: ``base`` (state / action widths, camera keys), then ``overrides``.
 
-
-def load_lerobot(path: str | os.PathLike, execution: Execution | None = None) -> Policy:
-    """A jaxact ACT policy from a LeRobot ``pretrained_model/`` folder (0.4+ processors or the <= 0.3 layout)."""
-    from jaxact.models import lerobot_io
-
-    return lerobot_io.load_lerobot(path, execution=execution)
-
-
-def save_lerobot(policy_or_params, path: str | os.PathLike, config: ACTConfig | None = None, constants=None,
-                 norm_stats=None) -> Path:
-    """Write a LeRobot 0.6 ``pretrained_model/`` folder; see :func:`jaxact.models.lerobot_io.save_lerobot`."""
-    from jaxact.models import lerobot_io
-
-    return lerobot_io.save_lerobot(policy_or_params, path, config=config, constants=constants, norm_stats=norm_stats)
+    ``image_shapes`` are the training image sizes ``camera_shapes``; ``n_action_steps`` follows ``chunk_size``
+    unless given; ``pretrained_backbone_weights`` names torchvision's ImageNet weights when a backbone file is
+    used, else None.
+    """
+    fields = dict(base)
+    fields["image_shapes"] = tuple(tuple(camera_shapes[key]) for key in fields["image_keys"])
+    fields["pretrained_backbone_weights"] = "ResNet18_Weights.IMAGENET1K_V1" if backbone_weights is not None else None
+    chunk_size = int(overrides.get("chunk_size", ACTConfig.__dataclass_fields__["chunk_size"].default))
+    if "n_action_steps" not in overrides and "temporal_ensemble_coeff" not in overrides:
+        fields["n_action_steps"] = chunk_size
+    fields.update(overrides)
+    return ACTConfig(**fields)

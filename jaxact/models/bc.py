@@ -12,8 +12,14 @@ Architecture (``BCConfig()`` defaults are the study's):
 - inference: EMA smoothing alpha = 0.5 of the executed actions (``ema_alpha``); the chunked variant executes its
   chunk like ACT's queue (``n_action_steps``).
 
-Everything is a pure function of explicit variables ``{"params": ..., "constants": ...}`` (FrozenBN buffers in
-``"constants"``, never trained). The model computes in the dtype of its parameters, so casting the parameters to
+The model interface (the same as every jaxact model module, :mod:`jaxact.models.registry`)::
+
+    variables = with_norm_stats(init(rng, config), dataset_norm_stats(loader.norm_stats, config))
+    loss, metrics = loss(variables, batch, rng, train, config=config)
+    chunk = chunk(variables, obs, config=config)       # (B, K, A) raw units
+
+Everything is a pure function of explicit variables ``{"params", "constants", "norm_stats"}`` (FrozenBN buffers in
+``"constants"``, never trained; the state / action mean and std in ``"norm_stats"``). The model computes in the dtype of its parameters, so casting the parameters to
 bfloat16 (``TrainConfig(compute_dtype="bfloat16")``) gives a bfloat16 forward pass with float32 master weights.
 
 The state is normalised with the training split's mean/std too (the study names only ImageNet image normalisation;
@@ -32,23 +38,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, IMAGENET_MEAN, IMAGENET_STD, OBS_STATE
-from jaxact.features import camera_name
-from jaxact.models.policy import (
-    Execution,
-    Policy,
-    PolicyError,
-    PolicySpec,
-    dataclass_from_dict,
-    normalize_mean_std,
-    prepare_observation,
-    register_policy_builder,
-    unnormalize_mean_std,
-)
-from jaxact.models.resnet import CONSTANTS, ResNet18, load_torchvision_resnet18
+from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, OBS_STATE, camera_name
+from jaxact.models.normalize import NORM_STATS, imagenet_normalize, normalize, stats_of, unit_float_image, unnormalize
+from jaxact.models.policy import Execution, PolicyError
+from jaxact.models.resnet import CONSTANTS, ResNet18
 
-__all__ = ["BCConfig", "BC", "TinyEncoder", "BCHead", "bc_init", "bc_apply", "bc_loss", "bc_loss_fn", "bc_chunk",
-           "make_bc_policy", "MODEL_TYPE"]
+__all__ = ["MODEL_TYPE", "Config", "BCConfig", "BC", "TinyEncoder", "BCHead", "init", "apply", "loss", "chunk",
+           "dataset_norm_stats", "execution", "config_for_dataset"]
 
 MODEL_TYPE = "bc"
 BACKBONES = ("resnet18", "tiny")
@@ -59,8 +55,9 @@ class BCConfig:
     """The study's BC (defaults) or its chunked variant (``chunk_size`` > 1).
 
     backbone: "resnet18" (the study's) or "tiny" (a 2-conv encoder for CPU tests; ``tiny_features`` wide).
-    pretrained_backbone: a local torchvision ResNet-18 file (``resnet18-f37072fd.pth`` or ``.safetensors``) that
-        initialises both encoders; None keeps torchvision's random init. Nothing is downloaded.
+    pretrained_backbone: the local torchvision ResNet-18 file (``resnet18-f37072fd.pth`` or ``.safetensors``) both
+        encoders start from (``jaxact.models.registry.init_variables`` reads it; :func:`init` takes its loaded
+        variables); None: torchvision's random init. Nothing is downloaded.
     image_size: (height, width) the encoders see; other input sizes are resized bilinearly inside the model.
     chunk_size: K actions predicted per call. n_action_steps: actions executed from each chunk (queue).
     ema_alpha: EMA smoothing of executed actions at inference (None: off).
@@ -124,9 +121,6 @@ class BCConfig:
         """The study's execution of this model: queue of ``n_action_steps`` plus EMA ``ema_alpha``."""
         return Execution(n_action_steps=self.n_action_steps, ema_alpha=self.ema_alpha)
 
-    def spec(self) -> PolicySpec:
-        return PolicySpec(self.image_keys, self.state_dim, self.action_dim, self.chunk_size)
-
 
 class TinyEncoder(nn.Module):
     """Two strided 3x3 convs + ReLU + global average pool -> (N, features). For tests only."""
@@ -188,28 +182,22 @@ def _compute_dtype(variables) -> Any:
     return jax.tree_util.tree_leaves(variables["params"])[0].dtype
 
 
-def _model_inputs(config: BCConfig, norm_stats, obs, dtype):
-    """Prepared observations (state float32 raw, images float [0, 1]) -> normalised model inputs in ``dtype``."""
-    mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
-    std = jnp.asarray(IMAGENET_STD, jnp.float32)
+def _model_inputs(config: BCConfig, variables, obs, dtype):
+    """Raw observations (state raw units, images uint8 or float [0, 1]) -> normalised model inputs in ``dtype``."""
     images = {}
     for key in config.image_keys:
-        image = obs[key]
+        image = unit_float_image(obs[key])
         if tuple(image.shape[1:3]) != config.image_size:
             image = jax.image.resize(image, (image.shape[0], *config.image_size, 3), method="bilinear")
-        images[key] = ((image - mean) / std).astype(dtype)
-    state = normalize_mean_std(obs[OBS_STATE], norm_stats[OBS_STATE]).astype(dtype)
+        images[key] = imagenet_normalize(image).astype(dtype)
+    state_stats = stats_of(variables, OBS_STATE, "BC", config.state_dim)
+    state = normalize(jnp.asarray(obs[OBS_STATE], jnp.float32), state_stats).astype(dtype)
     return images, state
 
 
-def _check_norm_stats(config: BCConfig, norm_stats) -> None:
-    for key in (OBS_STATE, ACTION):
-        if key not in norm_stats or "mean" not in norm_stats[key] or "std" not in norm_stats[key]:
-            raise PolicyError(f"BC needs norm stats 'mean' and 'std' for {key!r}; got features {sorted(norm_stats)}")
-    for key, width in ((OBS_STATE, config.state_dim), (ACTION, config.action_dim)):
-        shape = np.shape(norm_stats[key]["mean"])
-        if shape != (width,):
-            raise PolicyError(f"norm stats for {key!r} have shape {shape}; BCConfig expects ({width},)")
+def _trace_variables(variables) -> dict:
+    """The collections the linen module reads (no norm stats)."""
+    return {name: value for name, value in variables.items() if name != NORM_STATS}
 
 
 @functools.lru_cache(maxsize=8)
@@ -223,36 +211,38 @@ def _compiled_init(config: BCConfig, head_only: bool):
     return jax.jit(lambda key: BC(config).init(key, images, state))
 
 
-def bc_init(rng: jax.Array, config: BCConfig) -> dict:
-    """Variables {"params", "constants"?}; both ResNet encoders get ``config.pretrained_backbone`` if set."""
-    if config.pretrained_backbone is None:
+def init(rng: jax.Array, config: BCConfig, *, backbone: Mapping[str, Any] | None = None) -> dict:
+    """Variables ``{"params", "constants"?}``; with ``backbone`` (ResNet-18 variables ``{"params", "constants"}``,
+    e.g. ``torchvision_io.load_torchvision_resnet18(config.pretrained_backbone)``) both encoders start from a copy
+    of it and only the head is drawn from ``rng``. Add the statistics with ``normalize.with_norm_stats``."""
+    if backbone is None:
         return dict(_compiled_init(config, False)(rng))
     if config.backbone != "resnet18":
-        raise PolicyError("BCConfig.pretrained_backbone needs backbone='resnet18'")
-    pretrained = load_torchvision_resnet18(config.pretrained_backbone)
+        raise PolicyError("bc.init: a pretrained backbone needs BCConfig.backbone='resnet18'")
     variables = {"params": {"head": _compiled_init(config, True)(rng)["params"]}, CONSTANTS: {}}
     for key in config.image_keys:  # one copy per camera: the encoders are trained separately
         name = f"backbone_{camera_name(key)}"
-        variables["params"][name] = jax.tree_util.tree_map(jnp.array, pretrained["params"])
-        variables[CONSTANTS][name] = jax.tree_util.tree_map(jnp.array, pretrained[CONSTANTS])
+        variables["params"][name] = jax.tree_util.tree_map(jnp.array, backbone["params"])
+        variables[CONSTANTS][name] = jax.tree_util.tree_map(jnp.array, backbone[CONSTANTS])
     return variables
 
 
-def bc_apply(variables, config: BCConfig, norm_stats, obs, *, train: bool = False, rng: jax.Array | None = None):
-    """Normalised action predictions (B, K, A) float32 for prepared observations (see ``prepare_observation``)."""
+def apply(variables, obs, *, config: BCConfig, train: bool = False, rng: jax.Array | None = None):
+    """Normalised action predictions (B, K, A) float32 for raw observations."""
     dtype = _compute_dtype(variables)
-    images, state = _model_inputs(config, norm_stats, obs, dtype)
+    images, state = _model_inputs(config, variables, obs, dtype)
     rngs = {"dropout": rng} if train else None
-    return BC(config, dtype=dtype).apply(variables, images, state, train=train, rngs=rngs).astype(jnp.float32)
+    return BC(config, dtype=dtype).apply(_trace_variables(variables), images, state, train=train,
+                                         rngs=rngs).astype(jnp.float32)
 
 
-def bc_chunk(variables, config: BCConfig, norm_stats, obs) -> jax.Array:
-    """(B, K, A) raw-unit actions (eval mode) for prepared observations."""
-    normalised = bc_apply(variables, config, norm_stats, obs, train=False)
-    return unnormalize_mean_std(normalised, norm_stats[ACTION])
+def chunk(variables, obs, *, config: BCConfig) -> jax.Array:
+    """(B, K, A) raw-unit actions (eval mode) for raw observations (images uint8 or float in [0, 1])."""
+    normalised = apply(variables, obs, config=config, train=False)
+    return unnormalize(normalised, stats_of(variables, ACTION, "BC", config.action_dim))
 
 
-def bc_loss(variables, batch, rng, config: BCConfig, norm_stats, train: bool = True):
+def loss(variables, batch, rng, train: bool = True, *, config: BCConfig):
     """(loss, metrics) for a raw loader batch: MSE on normalised actions over valid (non-pad) entries.
 
     batch: ``observation.state`` (B, S), ``action`` (B, K', A) with K' >= chunk_size, ``action_is_pad`` (B, K')
@@ -269,50 +259,50 @@ def bc_loss(variables, batch, rng, config: BCConfig, norm_stats, train: bool = T
         valid = ~jnp.asarray(batch[ACTION_IS_PAD], bool)[:, : config.chunk_size]
     else:
         valid = jnp.ones(actions.shape[:2], bool)
-    obs = prepare_observation(batch, config.spec())
-    predicted = bc_apply(variables, config, norm_stats, obs, train=train, rng=rng)
-    target = normalize_mean_std(actions, norm_stats[ACTION])
+    action_stats = stats_of(variables, ACTION, "BC", config.action_dim)
+    predicted = apply(variables, batch, config=config, train=train, rng=rng)
+    target = normalize(actions, action_stats)
     weight = valid[..., None].astype(jnp.float32)
     count = jnp.maximum(weight.sum() * config.action_dim, 1.0)
     mse = jnp.sum(jnp.square(predicted - target) * weight) / count
-    raw = unnormalize_mean_std(predicted, norm_stats[ACTION])
+    raw = unnormalize(predicted, action_stats)
     mae = jnp.sum(jnp.abs(raw - actions) * weight) / count
     return mse, {"loss": mse, "mse": mse, "mae": mae}
 
 
-def bc_loss_fn(config: BCConfig, norm_stats):
-    """``loss_fn(variables, batch, rng, train) -> (loss, metrics)`` for ``jaxact.models.train``."""
-    _check_norm_stats(config, norm_stats)
-    stats = {key: {k: np.asarray(norm_stats[key][k], np.float32) for k in ("mean", "std")} for key in (OBS_STATE, ACTION)}
-
-    def loss_fn(variables, batch, rng, train):
-        return bc_loss(variables, batch, rng, config, stats, train=train)
-
-    return loss_fn
+# ------------------------------------------------------------------------------------- model interface
 
 
-def make_bc_policy(config: BCConfig, variables, norm_stats, execution: Execution | None = None) -> Policy:
-    """A ``Policy`` (raw units in and out) for trained BC variables; default execution: ``config.execution()``."""
-    _check_norm_stats(config, norm_stats)
-    stats = {key: {k: np.asarray(norm_stats[key][k], np.float32) for k in ("mean", "std")} for key in (OBS_STATE, ACTION)}
-
-    def chunk_fn(params, obs):
-        return bc_chunk(params, config, stats, obs)
-
-    return Policy(
-        chunk_fn,
-        variables,
-        config.spec(),
-        execution if execution is not None else config.execution(),
-        model_type=MODEL_TYPE,
-        model_config=config,
-        norm_stats=norm_stats,
-    )
+Config = BCConfig
 
 
-def _build_from_saved(model_config: dict, params, norm_stats, execution: Execution) -> Policy:
-    return make_bc_policy(dataclass_from_dict(BCConfig, model_config, source="bc model_config"), params, norm_stats,
-                          execution)
+def dataset_norm_stats(dataset_stats: Mapping[str, Mapping[str, Any]], config: BCConfig) -> dict:
+    """The statistics BC normalises with: the dataset's mean/std (and other statistics) of the state and the
+    action; images use ImageNet's constants inside the model."""
+    for key in (OBS_STATE, ACTION):
+        if key not in dataset_stats or "mean" not in dataset_stats[key] or "std" not in dataset_stats[key]:
+            raise PolicyError(f"BC needs norm stats 'mean' and 'std' for {key!r}; got features {sorted(dataset_stats)}")
+    for key, width in ((OBS_STATE, config.state_dim), (ACTION, config.action_dim)):
+        shape = np.shape(dataset_stats[key]["mean"])
+        if shape != (width,):
+            raise PolicyError(f"norm stats for {key!r} have shape {shape}; BCConfig expects ({width},)")
+    return {key: {name: np.asarray(value, np.float32) for name, value in dataset_stats[key].items()}
+            for key in (OBS_STATE, ACTION)}
 
 
-register_policy_builder(MODEL_TYPE, _build_from_saved)
+def execution(config: BCConfig) -> Execution:
+    """The study's execution of this model: queue of ``n_action_steps`` plus EMA ``ema_alpha``."""
+    return config.execution()
+
+
+def config_for_dataset(base: Mapping[str, Any], overrides: Mapping[str, Any], *,
+                       camera_shapes: Mapping[str, tuple[int, int]], backbone_weights=None) -> BCConfig:
+    """The config for a dataset: ``base`` (state / action widths, camera keys), then ``overrides``. BC resizes
+    every camera to ``image_size`` inside, so the dataset's camera sizes do not enter; a backbone file is
+    recorded as ``pretrained_backbone``."""
+    del camera_shapes
+    fields = dict(base)
+    if backbone_weights is not None:
+        fields["pretrained_backbone"] = str(backbone_weights)
+    fields.update(overrides)
+    return BCConfig(**fields)

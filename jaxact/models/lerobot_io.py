@@ -31,9 +31,13 @@ import jax
 import numpy as np
 
 from jaxact.features import ACTION, OBS_STATE
-from jaxact.models.act import OBS_ENV_STATE, ACTConfig, ACTConfigError, init_act, make_act_policy
-from jaxact.models.policy import NORM_EPS, Execution, Policy
-from jaxact.models.resnet import CONSTANTS, flax_to_torchvision, torchvision_to_flax
+from jaxact.models import act
+from jaxact.models.act import OBS_ENV_STATE, ACTConfig, ACTConfigError
+from jaxact.models.normalize import NORM_EPS, with_norm_stats
+from jaxact.models.policy import Execution, Policy
+from jaxact.models.registry import build_policy
+from jaxact.models.resnet import CONSTANTS
+from jaxact.models.torchvision_io import flax_to_torchvision, torchvision_to_flax
 from jaxact.models.tensor_files import TensorFileError, read_safetensors, write_safetensors
 
 __all__ = [
@@ -252,12 +256,13 @@ def _get(tree, path: tuple[str, ...]):
 
 
 def _expected_shapes(config: ACTConfig) -> tuple[dict, dict]:
-    return jax.eval_shape(lambda key: init_act(key, config), jax.random.key(0))
+    shapes = jax.eval_shape(lambda key: act.init(key, config), jax.random.key(0))
+    return shapes["params"], shapes[CONSTANTS]
 
 
 def torch_state_dict_to_flax(tensors: Mapping[str, np.ndarray], config: ACTConfig,
-                             source: str = WEIGHTS_FILE) -> tuple[dict, dict]:
-    """(params, constants) from LeRobot's ``model.*`` tensors. Missing, unexpected or misshapen keys raise,
+                             source: str = WEIGHTS_FILE) -> dict:
+    """Variables ``{"params", "constants"}`` from LeRobot's ``model.*`` tensors. Missing, unexpected or misshapen keys raise,
     naming ``source`` and the key (legacy ``normalize_*`` buffers are skipped: see :func:`read_lerobot`)."""
     heads, head_dim = config.n_heads, config.dim_model // config.n_heads
     d = config.dim_model
@@ -318,11 +323,12 @@ def torch_state_dict_to_flax(tensors: Mapping[str, np.ndarray], config: ACTConfi
             if got_paths[p] != shape:
                 raise LeRobotCheckpointError(f"{source}: {collection}{p} has shape {got_paths[p]} from the checkpoint; "
                                              f"the config needs {shape}")
-    return params, constants
+    return {"params": params, CONSTANTS: constants}
 
 
-def flax_to_torch_state_dict(params, constants, config: ACTConfig) -> dict[str, np.ndarray]:
+def flax_to_torch_state_dict(variables: Mapping[str, Any], config: ACTConfig) -> dict[str, np.ndarray]:
     """The inverse of :func:`torch_state_dict_to_flax`: LeRobot's ``model.*`` tensors (float32, torch layouts)."""
+    params, constants = variables["params"], variables[CONSTANTS]
     d = config.dim_model
     out: dict[str, np.ndarray] = {}
     host = lambda x: np.asarray(jax.device_get(x), np.float32)
@@ -433,7 +439,9 @@ def _read_legacy_stats(tensors: Mapping[str, np.ndarray], config: ACTConfig,
 
 
 def read_lerobot(path: str | os.PathLike) -> tuple[ACTConfig, dict, dict, dict[str, dict[str, np.ndarray]]]:
-    """(config, params, constants, norm_stats) from a LeRobot ACT ``pretrained_model/`` folder (either layout)."""
+    """(config, variables, norm_stats) from a LeRobot ACT ``pretrained_model/`` folder (either layout): variables
+    ``{"params", "constants", "norm_stats"}`` as :func:`jaxact.models.act.loss` / ``chunk`` take them, and every
+    statistic of the processor files (or legacy buffers)."""
     folder = Path(path)
     if not folder.is_dir():
         raise LeRobotCheckpointError(f"{folder}: not a folder (expected a LeRobot pretrained_model/ directory)")
@@ -443,7 +451,7 @@ def read_lerobot(path: str | os.PathLike) -> tuple[ACTConfig, dict, dict, dict[s
         tensors = read_safetensors(weights)
     except TensorFileError as err:
         raise LeRobotCheckpointError(str(err)) from None
-    params, constants = torch_state_dict_to_flax(tensors, config, source=str(weights))
+    variables = torch_state_dict_to_flax(tensors, config, source=str(weights))
     legacy = any(k.startswith(_LEGACY_PREFIXES) for k in tensors)
     if (folder / PREPROCESSOR_FILE).is_file():
         stats = _read_processor_stats(folder, config)
@@ -455,7 +463,7 @@ def read_lerobot(path: str | os.PathLike) -> tuple[ACTConfig, dict, dict, dict[s
     for key, feature_type in config.feature_types().items():
         if config.norm_mode(feature_type) == "MEAN_STD" and not {"mean", "std"} <= set(stats.get(key, {})):
             raise LeRobotCheckpointError(f"{folder}: no mean/std statistics for {key!r} ({feature_type}, MEAN_STD)")
-    return config, params, constants, stats
+    return config, with_norm_stats(variables, stats), stats
 
 
 def load_lerobot(path: str | os.PathLike, execution: Execution | None = None) -> Policy:
@@ -465,8 +473,8 @@ def load_lerobot(path: str | os.PathLike, execution: Execution | None = None) ->
     the same raw observation (images (B, H, W, 3) uint8 or [0, 1] float). ``execution`` defaults to the config's
     ``n_action_steps`` queue (or temporal ensembling when ``temporal_ensemble_coeff`` is set).
     """
-    config, params, constants, stats = read_lerobot(path)
-    return make_act_policy(config, params, constants, stats, execution)
+    config, variables, stats = read_lerobot(path)
+    return build_policy(act.MODEL_TYPE, config, variables, stats, execution)
 
 
 # ------------------------------------------------------------------------------------------------ writing
@@ -490,30 +498,31 @@ def _processor_json(name: str, steps: list[dict]) -> dict:
     return {"name": name, "steps": steps}
 
 
-def save_lerobot(policy_or_params, path: str | os.PathLike, config: ACTConfig | None = None, constants=None,
-                 norm_stats=None, overwrite: bool = False) -> Path:
+def save_lerobot(policy_or_variables, path: str | os.PathLike, config: ACTConfig | None = None, norm_stats=None,
+                 overwrite: bool = False) -> Path:
     """Write a LeRobot 0.6 ``pretrained_model/`` folder that ``ACTPolicy.from_pretrained`` and the processors load.
 
-    Pass a Policy from :func:`load_lerobot` / ``make_act_policy``, or ``params`` with ``config``, ``constants``
-    and ``norm_stats``. Refuses to replace an existing ``config.json`` unless ``overwrite``.
+    Pass an ACT Policy (:func:`load_lerobot`, ``registry.build_policy("act", ...)``), or ACT variables
+    ``{"params", "constants"}`` with ``config`` and ``norm_stats``. Refuses to replace an existing ``config.json``
+    unless ``overwrite``.
     """
-    if isinstance(policy_or_params, Policy):
-        policy = policy_or_params
-        if policy.model_type != "act":
+    if isinstance(policy_or_variables, Policy):
+        policy = policy_or_variables
+        if policy.model_type != act.MODEL_TYPE:
             raise ACTConfigError(f"save_lerobot: policy.model_type is {policy.model_type!r}; expected 'act'")
         config = config or policy.model_config
-        params = policy.params["params"]
-        constants = policy.params[CONSTANTS] if constants is None else constants
+        variables = policy.params
         norm_stats = policy.norm_stats if norm_stats is None else norm_stats
     else:
-        params = policy_or_params
-    if not isinstance(config, ACTConfig) or constants is None or norm_stats is None:
-        raise ACTConfigError("save_lerobot needs an ACTConfig, the constants and the norm stats (or an ACT Policy)")
+        variables = policy_or_variables
+    if not isinstance(config, ACTConfig) or norm_stats is None or not {"params", CONSTANTS} <= set(variables):
+        raise ACTConfigError("save_lerobot needs an ACTConfig, variables {'params', 'constants'} and the norm stats "
+                             "(or an ACT Policy)")
     folder = Path(path)
     if (folder / CONFIG_FILE).exists() and not overwrite:
         raise LeRobotCheckpointError(f"{folder / CONFIG_FILE} exists; refusing to overwrite (pass overwrite=True)")
     folder.mkdir(parents=True, exist_ok=True)
-    tensors = flax_to_torch_state_dict(params, constants, config)
+    tensors = flax_to_torch_state_dict(variables, config)
     flat = _flat_stats(norm_stats, config)
     inputs, outputs = _features_json(config)
     norm_map = {ftype: config.norm_mode(ftype) for ftype, _ in config.normalization_mapping}

@@ -19,6 +19,7 @@ the best checkpoint's policy to ``run_dir/policy``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -31,30 +32,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.features import ACTION, OBS_STATE
+from jaxact.models import registry
+from jaxact.models.normalize import with_norm_stats
 from jaxact.models.policy import Execution, Policy, PolicyError, dataclass_from_dict
+from jaxact.models.registry import build_policy, init_variables
 
-__all__ = ["MODEL_TYPES", "POLICY_DIR", "TrainedPolicy", "model_config_for", "init_variables",
-           "build_policy", "train_policy", "load_policy", "policy_from_checkpoint"]
+__all__ = ["POLICY_DIR", "TrainedPolicy", "model_config_for", "init_variables", "build_policy", "train_policy",
+           "load_policy", "policy_from_checkpoint"]
 
-MODEL_TYPES = ("act", "bc")
 POLICY_DIR = "policy"  # the exported policy inside a run folder
-
-
-def _model_module(model_type: str):
-    if model_type == "act":
-        from jaxact.models import act
-
-        return act
-    if model_type == "bc":
-        from jaxact.models import bc
-
-        return bc
-    raise PolicyError(f"model_type {model_type!r} is unknown; expected one of {MODEL_TYPES}")
-
-
-def _config_class(model_type: str):
-    module = _model_module(model_type)
-    return module.ACTConfig if model_type == "act" else module.BCConfig
 
 
 # ----------------------------------------------------------------------------------------- model configs
@@ -66,65 +52,30 @@ def _camera_shape(ds, key: str) -> tuple[int, int]:
 
 
 def model_config_for(ds, model_type: str, overrides: Mapping[str, Any] | None = None,
-                     image_size: tuple[int, int] | None = None):
+                     image_size: tuple[int, int] | None = None, backbone_weights: str | os.PathLike | None = None):
     """The model config for a dataset: its state / action widths and cameras, then ``overrides`` (config fields).
 
-    ACT: ``image_shapes`` are the training image sizes (``image_size`` or each camera's native size) and
-    ``n_action_steps`` follows ``chunk_size`` unless given. BC: ``image_size`` is left to the overrides (BC resizes
-    inside the model).
+    The model module fills in the rest from the training image sizes (``image_size`` or each camera's native size)
+    and the backbone file (``config_for_dataset``: ACT's ``image_shapes`` and ``n_action_steps``, BC's
+    ``pretrained_backbone``).
     """
+    module = registry.model_module(model_type)
     overrides = dict(overrides or {})
     for key in (OBS_STATE, ACTION):
         if key not in ds.features:
             raise PolicyError(f"{ds.root}/meta/info.json: no {key!r} feature; a policy needs state and action")
-    state_dim = int(np.prod(ds.features[OBS_STATE]["shape"]))
-    action_dim = int(np.prod(ds.features[ACTION]["shape"]))
-    cls = _config_class(model_type)
-    fields = {f.name for f in dataclasses.fields(cls)}
+    fields = {f.name for f in dataclasses.fields(module.Config)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise PolicyError(f"{model_type} config: unknown field(s) {unknown}; expected some of {sorted(fields)}")
-    base: dict[str, Any] = {"state_dim": state_dim, "action_dim": action_dim}
     image_keys = tuple(overrides.pop("image_keys", ds.camera_keys))
     missing = [key for key in image_keys if key not in ds.camera_keys]
     if missing:
         raise PolicyError(f"{ds.root}: camera(s) {missing} not in the dataset; it has {list(ds.camera_keys)}")
-    base["image_keys"] = image_keys
-    if model_type == "act":
-        base["image_shapes"] = tuple(tuple(image_size) if image_size else _camera_shape(ds, key) for key in image_keys)
-        base["pretrained_backbone_weights"] = None
-        chunk_size = int(overrides.get("chunk_size", cls.__dataclass_fields__["chunk_size"].default))
-        if "n_action_steps" not in overrides and "temporal_ensemble_coeff" not in overrides:
-            base["n_action_steps"] = chunk_size
-    base.update(overrides)
-    return cls(**base)
-
-
-def init_variables(model_type: str, config, seed: int, backbone_weights: str | os.PathLike | None = None,
-                   image_size: tuple[int, int] = (64, 64)) -> dict:
-    """Fresh variables ``{"params", "constants"}`` of a model.
-
-    ACT: the ResNet-18 from a local torchvision file ``backbone_weights`` if given. BC reads its own
-    ``config.pretrained_backbone`` (``backbone_weights`` must then be None).
-    """
-    module = _model_module(model_type)
-    if model_type == "act":
-        params, constants = module.init_act(jax.random.key(seed), config, backbone_weights=backbone_weights,
-                                            image_size=image_size)
-        return {"params": params, "constants": constants}
-    if backbone_weights is not None:
-        raise PolicyError("init_variables: BC takes its backbone file from BCConfig.pretrained_backbone")
-    return module.bc_init(jax.random.key(seed), config)
-
-
-def build_policy(model_type: str, config, variables: Mapping[str, Any], norm_stats, execution: Execution | None = None
-                 ) -> Policy:
-    """A ``Policy`` from trained variables ``{"params", "constants"}`` and the training statistics."""
-    module = _model_module(model_type)
-    if model_type == "act":
-        return module.make_act_policy(config, variables["params"], variables.get("constants", {}), norm_stats,
-                                      execution)
-    return module.make_bc_policy(config, dict(variables), norm_stats, execution)
+    base = {"state_dim": int(np.prod(ds.features[OBS_STATE]["shape"])),
+            "action_dim": int(np.prod(ds.features[ACTION]["shape"])), "image_keys": image_keys}
+    camera_shapes = {key: tuple(image_size) if image_size else _camera_shape(ds, key) for key in image_keys}
+    return module.config_for_dataset(base, overrides, camera_shapes=camera_shapes, backbone_weights=backbone_weights)
 
 
 # ------------------------------------------------------------------------------------------------ training
@@ -156,48 +107,33 @@ def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, mode
                  cache_dir: str | None = None, resume: bool = False, progress: bool = True) -> TrainedPolicy:
     """Train an ACT or BC policy on a LeRobotDataset folder; save the best checkpoint's policy to ``run_dir/policy``.
 
-    model_overrides: fields of ``ACTConfig`` / ``BCConfig`` (the dataset fills state/action widths and cameras).
-    train_config: a ``TrainConfig`` (default ``TrainConfig.act_study()`` / ``TrainConfig.bc_study()``).
+    model_type: a registered model (``jaxact.models.registry.MODELS``: "act", "bc").
+    model_overrides: fields of its config (``ACTConfig`` / ``BCConfig``; the dataset fills state/action widths and
+    cameras). train_config: a ``TrainConfig`` (default: the model's preset, ``TrainConfig.act_study()`` /
+    ``TrainConfig.bc_study()``).
     split: (train, val, test) fractions or counts of whole episodes (``split_episodes``, seeded by ``split_seed``,
     which also seeds the sample order); validation runs on the val episodes when there are any. image_size:
     (height, width) the loader resizes frames to (None: native). backbone_weights: a local torchvision
     ResNet-18 file (nothing is downloaded). cache_dir: memory-map the decoded frames there instead of RAM.
     """
-    from jaxact.models.train import TrainConfig, act_loss_fn, dataset_loaders, fit
+    from jaxact.data import open_dataset
+    from jaxact.models.train import dataset_loaders, fit
 
-    if model_type not in MODEL_TYPES:
-        raise PolicyError(f"model_type {model_type!r} is unknown; expected one of {MODEL_TYPES}")
+    module = registry.model_module(model_type)
     run_dir = Path(run_dir)
     if train_config is None:
-        train_config = TrainConfig.act_study() if model_type == "act" else TrainConfig.bc_study()
-    model_overrides = dict(model_overrides or {})
-    if model_type == "bc" and backbone_weights is not None:
-        model_overrides["pretrained_backbone"] = str(backbone_weights)
-        backbone_weights = None
-    if model_type == "act" and backbone_weights is not None:
-        model_overrides.setdefault("pretrained_backbone_weights", "ResNet18_Weights.IMAGENET1K_V1")
-    from jaxact.data import open_dataset
-
-    config = model_config_for(open_dataset(dataset), model_type, model_overrides, image_size)
+        train_config = registry.train_preset(model_type)()
+    config = model_config_for(open_dataset(dataset), model_type, model_overrides, image_size, backbone_weights)
     ds, episodes, train_loader, val_loader = dataset_loaders(
         dataset, batch_size=train_config.batch_size, action_horizon=config.chunk_size, image_size=image_size,
         split=tuple(split), seed=split_seed, cache_dir=cache_dir)
     try:
-        if model_type == "act":
-            from jaxact.models.act import act_norm_stats
-
-            norm_stats = act_norm_stats(train_loader.norm_stats, config)
-            loss_fn = act_loss_fn(config, norm_stats)
-        else:
-            from jaxact.models.bc import bc_loss_fn
-
-            norm_stats = {key: dict(value) for key, value in train_loader.norm_stats.items()}
-            loss_fn = bc_loss_fn(config, norm_stats)
-        init_size = image_size or (config.image_shapes[0] if model_type == "act" else config.image_size)
-        variables = init_variables(model_type, config, train_config.seed, backbone_weights, tuple(init_size))
-        result = fit(train_config, loss_fn, variables, train_loader, run_dir=run_dir, val_data=val_loader,
-                     norm_stats=norm_stats, model_type=model_type, model_config=config, resume=resume,
-                     progress=progress)
+        norm_stats = module.dataset_norm_stats(train_loader.norm_stats, config)
+        variables = with_norm_stats(init_variables(model_type, config, train_config.seed, backbone_weights),
+                                    norm_stats)
+        result = fit(train_config, functools.partial(module.loss, config=config), variables, train_loader,
+                     run_dir=run_dir, val_data=val_loader, norm_stats=norm_stats, model_type=model_type,
+                     model_config=config, resume=resume, progress=progress)
     finally:
         train_loader.close()
         if val_loader is not None:
@@ -239,7 +175,7 @@ def policy_from_checkpoint(run_dir: str | os.PathLike, step: int | None = None,
     ``fit`` writes them, and restores the parameters with ``jaxact.models.checkpoint.Checkpointer``.
     """
     from jaxact.data.stats import load_norm_stats
-    from jaxact.models.checkpoint import Checkpointer
+    from jaxact.models.checkpoint import Checkpointer, CheckpointError
     from jaxact.models.train import CHECKPOINT_DIR, TrainConfig, create_train_state, make_optimizer
 
     run_dir = Path(run_dir)
@@ -253,21 +189,16 @@ def policy_from_checkpoint(run_dir: str | os.PathLike, step: int | None = None,
     except json.JSONDecodeError as err:
         raise PolicyError(f"{config_path}: not valid JSON ({err})") from err
     model_type = run_config.get("model_type")
-    if model_type not in MODEL_TYPES:
-        raise PolicyError(f"{config_path}: model_type {model_type!r}; expected one of {MODEL_TYPES}")
-    config = dataclass_from_dict(_config_class(model_type), run_config.get("model_config") or {},
-                                 source=f"{config_path} model_config")
+    module = registry.model_module(model_type, source=str(config_path))
+    config = registry.config_from_dict(model_type, run_config.get("model_config") or {},
+                                       source=f"{config_path} model_config")
     train_config = dataclass_from_dict(TrainConfig, run_config.get("train_config") or {},
                                        source=f"{config_path} train_config")
     norm_stats = load_norm_stats(run_dir / "norm_stats.json")
-    if model_type == "bc":  # parameter shapes only: the backbone file is not needed
-        config_for_init, init_size = dataclasses.replace(config, pretrained_backbone=None), config.image_size
-    else:  # ACT's parameter shapes do not depend on the image size
-        config_for_init, init_size = config, (config.image_shapes[0] if config.image_shapes else (64, 64))
-    template_vars = jax.eval_shape(lambda: init_variables(model_type, config_for_init, 0, None, tuple(init_size)))
-    template_vars = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), template_vars)
+    # Parameter shapes only (no backbone file is read); the statistics are checkpointed with the variables.
+    shapes = jax.eval_shape(lambda key: module.init(key, config), jax.random.key(0))
+    random_variables = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     optimizer = make_optimizer(train_config)
-    template = create_train_state(template_vars, optimizer, train_config.seed)
     checkpointer = Checkpointer(run_dir / CHECKPOINT_DIR, keep=train_config.keep_checkpoints,
                                 keep_best=train_config.keep_best)
     try:
@@ -275,7 +206,16 @@ def policy_from_checkpoint(run_dir: str | os.PathLike, step: int | None = None,
         if chosen is None:
             best = checkpointer.best_step()
             chosen = best if best is not None else checkpointer.latest_step()
-        state, _, _ = checkpointer.restore(template, step=chosen)
+        template = create_train_state(with_norm_stats(random_variables, norm_stats), optimizer, train_config.seed)
+        try:
+            state, _, _ = checkpointer.restore(template, step=chosen)
+        except CheckpointError as err:
+            # Runs saved before the statistics travelled with the variables hold none in their checkpoints.
+            try:
+                old_layout = create_train_state(random_variables, optimizer, train_config.seed)
+                state, _, _ = checkpointer.restore(old_layout, step=chosen)
+            except CheckpointError:
+                raise err from None
     finally:
         checkpointer.close()
     return build_policy(model_type, config, jax.device_get(state.variables()), norm_stats, execution)
@@ -301,7 +241,7 @@ def load_policy(path: str | os.PathLike, execution: Execution | None = None) -> 
         return Policy.load(path / POLICY_DIR, execution)
     for candidate in (path, path / "pretrained_model"):
         if (candidate / "model.safetensors").is_file() and (candidate / "config.json").is_file():
-            from jaxact.models.act import load_lerobot
+            from jaxact.models.lerobot_io import load_lerobot
 
             return load_lerobot(candidate, execution)
     if (path / "checkpoints").is_dir():

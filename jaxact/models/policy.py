@@ -35,13 +35,12 @@ images float32 in [0, 1]) and returns raw-unit actions::
                     execution=Execution(n_action_steps=100))
 
 ``Policy.save(dir)`` / ``Policy.load(dir)`` need ``model_type``, ``model_config`` (a frozen dataclass) and
-``norm_stats``; the model module registers a builder with ``register_policy_builder``.
+``norm_stats``: a policy of a registered model (``jaxact.models.registry.build_policy``) has them.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import os
 from collections.abc import Callable, Mapping
@@ -53,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.features import IMAGE_PREFIX, OBS_STATE
+from jaxact.models.normalize import unit_float_image
 
 __all__ = [
     "Execution",
@@ -60,15 +60,9 @@ __all__ = [
     "Policy",
     "PolicyError",
     "prepare_observation",
-    "normalize_mean_std",
-    "unnormalize_mean_std",
-    "register_policy_builder",
     "dataclass_from_dict",
     "ensemble_weights",
 ]
-
-# LeRobot's normaliser epsilon (MEAN_STD: (x - mean) / (std + eps)).
-NORM_EPS = 1e-8
 
 POLICY_CONFIG_FILE = "policy.json"
 PARAMS_FILE = "params.msgpack"
@@ -157,21 +151,6 @@ def dataclass_from_dict(cls, data: Mapping[str, Any], *, source: str = "config")
         raise PolicyError(f"{source}: cannot build {cls.__name__}: {err}") from err
 
 
-# ------------------------------------------------------------------------------------------ normalisation
-def normalize_mean_std(x: jax.Array, stats: Mapping[str, Any]) -> jax.Array:
-    """LeRobot MEAN_STD: (x - mean) / (std + 1e-8); stats broadcast over the trailing feature axis."""
-    mean = jnp.asarray(stats["mean"], jnp.float32)
-    std = jnp.asarray(stats["std"], jnp.float32)
-    return (x - mean) / (std + NORM_EPS)
-
-
-def unnormalize_mean_std(x: jax.Array, stats: Mapping[str, Any]) -> jax.Array:
-    """LeRobot's inverse: x * std + mean (no epsilon)."""
-    mean = jnp.asarray(stats["mean"], jnp.float32)
-    std = jnp.asarray(stats["std"], jnp.float32)
-    return x * std + mean
-
-
 def prepare_observation(obs: Mapping[str, Any], spec: PolicySpec) -> dict[str, jax.Array]:
     """Pick the keys a policy reads and convert them: state -> float32 (B, S); images -> float32 in [0, 1].
 
@@ -196,13 +175,9 @@ def prepare_observation(obs: Mapping[str, Any], spec: PolicySpec) -> dict[str, j
             raise PolicyError(
                 f"observation[{key!r}] has shape {tuple(image.shape)}; expected ({batch}, H, W, 3) (batch-first, RGB)"
             )
-        if image.dtype == jnp.uint8:
-            image = image.astype(jnp.float32) / 255.0
-        elif jnp.issubdtype(image.dtype, jnp.floating):
-            image = image.astype(jnp.float32)
-        else:
+        if image.dtype != jnp.uint8 and not jnp.issubdtype(image.dtype, jnp.floating):
             raise PolicyError(f"observation[{key!r}] has dtype {image.dtype}; expected uint8 or float in [0, 1]")
-        prepared[key] = image
+        prepared[key] = unit_float_image(image)
     return prepared
 
 
@@ -260,16 +235,6 @@ def _ema(alpha, action, state):
 
 
 # ------------------------------------------------------------------------------------------------ policy
-_BUILDERS: dict[str, Callable[..., "Policy"]] = {}
-# Modules that register a builder when imported; Policy.load imports only these (never a path from the file).
-_BUILDER_MODULES = {"act": "jaxact.models.act", "bc": "jaxact.models.bc"}
-
-
-def register_policy_builder(model_type: str, builder: Callable[..., "Policy"]) -> None:
-    """Register ``builder(model_config: dict, params, norm_stats, execution: Execution) -> Policy`` for load()."""
-    _BUILDERS[model_type] = builder
-
-
 class Policy:
     """A chunk model plus its execution mode. See the module docstring for the pure and the object API.
 
@@ -455,15 +420,10 @@ class Policy:
         for key in ("model_type", "model_config", "spec", "execution"):
             if key not in meta:
                 raise PolicyError(f"{config_path}: missing field {key!r}")
+        from jaxact.models import registry  # the models sit above this module
+
         model_type = meta["model_type"]
-        if model_type not in _BUILDERS:
-            if model_type not in _BUILDER_MODULES:
-                raise PolicyError(
-                    f"{config_path}: model_type {model_type!r} is unknown; expected one of {sorted(_BUILDER_MODULES)}"
-                )
-            importlib.import_module(_BUILDER_MODULES[model_type])
-        if model_type not in _BUILDERS:
-            raise PolicyError(f"{config_path}: {_BUILDER_MODULES[model_type]} registers no builder for {model_type!r}")
+        config = registry.config_from_dict(model_type, meta["model_config"], source=f"{config_path} model_config")
         try:
             params = serialization.msgpack_restore((directory / PARAMS_FILE).read_bytes())
         except Exception as err:  # msgpack raises several unrelated types on corrupt input
@@ -471,7 +431,7 @@ class Policy:
         norm_stats = load_norm_stats(directory / NORM_STATS_FILE)
         if execution is None:
             execution = dataclass_from_dict(Execution, meta["execution"], source=str(config_path))
-        policy = _BUILDERS[model_type](meta["model_config"], params, norm_stats, execution)
+        policy = registry.build_policy(model_type, config, params, norm_stats, execution)
         saved_spec = dataclass_from_dict(PolicySpec, meta["spec"], source=str(config_path))
         if policy.spec != saved_spec:
             raise PolicyError(f"{config_path}: spec {saved_spec} does not match the rebuilt model's {policy.spec}")

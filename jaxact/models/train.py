@@ -2,22 +2,25 @@
 
 ```python
 config = TrainConfig.bc_study()                       # or TrainConfig.act_study(), .replace(steps=...)
-loss_fn = bc_loss_fn(bc_config, loader.norm_stats)   # (variables, batch, rng, train) -> (loss, metrics)
+norm_stats = bc.dataset_norm_stats(loader.norm_stats, bc_config)
+variables = with_norm_stats(bc.init(jax.random.key(0), bc_config), norm_stats)
+loss_fn = functools.partial(bc.loss, config=bc_config)   # (variables, batch, rng, train) -> (loss, metrics)
 result = fit(config, loss_fn, variables, train_loader, val_data=val_loader, run_dir="runs/bc",
-             norm_stats=loader.norm_stats, model_type="bc", model_config=bc_config)
+             norm_stats=norm_stats, model_type="bc", model_config=bc_config)
 result.best_variables()                               # restored from the best checkpoint (by val MAE)
 ```
 
 - ``TrainState`` holds ``params`` (trained, float32 master copy), ``constants`` (frozen variable collections such
-  as FrozenBatchNorm buffers: never updated, never decayed), ``opt_state``, ``step`` and ``rng``.
+  as FrozenBatchNorm buffers and the normalisation statistics: never updated, never decayed), ``opt_state``,
+  ``step`` and ``rng``.
 - ``make_optimizer``: LeRobot's preset: ``clip_by_global_norm`` (torch's rule, ``min(1, c / (norm + 1e-6))``)
   then AdamW (decoupled weight decay, applied to every parameter as torch's AdamW does) with a separate learning
   rate for parameters under a module whose name starts with ``backbone``; ``optimizer="adam"`` gives
   torch's Adam (L2 weight decay added to the gradient) for the study's BC.
 - ``make_train_step``: ``jax.jit`` once with ``donate_argnums=0``, the state replicated and the batch split on the
   ``"data"`` axis of a ``Mesh`` over all devices (``NamedSharding``; docs/multi_gpu.md for several hosts). ``compute_dtype="bfloat16"`` casts
-  params and constants to bfloat16 for the forward/backward pass (models compute in their params' dtype);
-  gradients and the optimizer update stay float32.
+  params and constants (not the normalisation statistics) to bfloat16 for the forward/backward pass (models
+  compute in their params' dtype); gradients and the optimizer update stay float32.
 - ``fit``: early stopping on ``val_mae`` with patience, orbax checkpoints (``jaxact.models.checkpoint``) with
   exact resume, ``metrics.jsonl``, optional Weights & Biases / TensorBoard, a tqdm bar with ETA and
   ``loss.png``.
@@ -47,6 +50,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxact.features import ACTION, ACTION_IS_PAD, OBS_STATE
 from jaxact.models import attention
+from jaxact.models.normalize import NORM_STATS
 
 __all__ = [
     "TrainConfig",
@@ -68,7 +72,6 @@ __all__ = [
     "plot_metrics",
     "read_metrics",
     "dataset_loaders",
-    "act_loss_fn",
     "add_train_arguments",
     "train_config_from_args",
     "split_from_args",
@@ -378,8 +381,9 @@ def make_train_step(
 
         def objective(params):
             variables = {"params": params, **state.constants}
-            if dtype != jnp.float32:
-                variables = _cast_floating(variables, dtype)
+            if dtype != jnp.float32:  # the normalisation statistics stay float32
+                variables = {name: value if name == NORM_STATS else _cast_floating(value, dtype)
+                             for name, value in variables.items()}
             # Fused kernels (custom calls) only where the step runs on one device: XLA cannot split them.
             with attention.allow_fused_kernels(mesh.devices.size == 1):
                 loss, metrics = loss_fn(variables, batch, step_rng, True)
@@ -836,31 +840,6 @@ def dataset_loaders(
         val = jd.Loader(ds, jd.LoaderConfig(batch_size=batch_size, seed=seed, shuffle=False, drop_last=False,
                                             repeat=False, **common), episodes=episodes["val"])
     return ds, episodes, train, val
-
-
-def act_loss_fn(config, norm_stats) -> Callable:
-    """``loss_fn(variables, batch, rng, train)`` for ACT (``jaxact.models.act.act_loss``); in eval mode it adds
-    ``mae``, the raw-unit mean absolute error of the predicted chunk over valid steps (for early stopping).
-
-    ``norm_stats``: what ACT normalises with (``act_norm_stats(loader.norm_stats, config)``).
-    """
-    from jaxact.models.act import act_chunk, act_loss
-    from jaxact.models.resnet import CONSTANTS
-
-    def loss_fn(variables, batch, rng, train):
-        constants = variables.get(CONSTANTS, {})
-        loss, metrics = act_loss(variables["params"], batch, rng, config, train, constants=constants,
-                                 norm_stats=norm_stats)
-        if not train:
-            chunk = act_chunk(variables["params"], config, norm_stats, batch, constants=constants)
-            actions = jnp.asarray(batch[ACTION], jnp.float32)
-            is_pad = batch.get(ACTION_IS_PAD)
-            valid = (jnp.ones(actions.shape[:2], bool) if is_pad is None else ~jnp.asarray(is_pad, bool))[..., None]
-            count = jnp.maximum(1.0, valid.sum() * actions.shape[-1])
-            metrics = dict(metrics, mae=jnp.sum(jnp.abs(chunk - actions) * valid) / count)
-        return loss, metrics
-
-    return loss_fn
 
 
 # ------------------------------------------------------------------------------------------------------ CLI

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from jaxact.features import IMAGENET_MEAN, IMAGENET_STD
-from jaxact.models import act, attention, lerobot_io, resnet
+from jaxact.models import act, attention, lerobot_io, registry, resnet, torchvision_io
+from jaxact.models.normalize import NormStatsError, with_norm_stats
 from jaxact.models.policy import Execution, Policy
 from jaxact.models.tensor_files import write_safetensors
 
@@ -24,7 +25,7 @@ TINY06 = Path(__file__).resolve().parents[1] / "fixtures" / "act" / "lerobot06_t
 
 @pytest.fixture(scope="module")
 def tiny():
-    config, params, constants, stats = lerobot_io.read_lerobot(TINY06 / "pretrained_model")
+    config, variables, stats = lerobot_io.read_lerobot(TINY06 / "pretrained_model")
     golden = dict(np.load(TINY06 / "golden.npz"))
     batch = {
         "observation.state": golden["inputs.observation.state"],
@@ -33,7 +34,7 @@ def tiny():
         "action": golden["inputs.action"],
         "action_is_pad": golden["inputs.action_is_pad"],
     }
-    return dataclasses.replace(config, dropout=0.0), params, constants, stats, batch, golden
+    return dataclasses.replace(config, dropout=0.0), variables, stats, batch, golden
 
 
 def test_parameter_counts_match_lerobot():
@@ -43,7 +44,7 @@ def test_parameter_counts_match_lerobot():
     aloha = act.ACTConfig(state_dim=14, action_dim=14, image_keys=("observation.images.top",),
                           image_shapes=((480, 640),))
     assert act.count_params(aloha) == 51_613_582
-    _, constants = jax.eval_shape(lambda key: act.init_act(key, act.ACTConfig()), jax.random.key(0))
+    constants = jax.eval_shape(lambda key: act.init(key, act.ACTConfig()), jax.random.key(0))["constants"]
     assert constants["vae_encoder_pos_enc"].shape == (102, 512)
     assert sum(math.prod(x.shape) for x in jax.tree.leaves(constants)) == 71_424  # LeRobot's buffers
 
@@ -110,33 +111,42 @@ def test_norm_stats_use_imagenet_for_cameras_and_name_missing_stats():
     dataset = {"observation.state": {"mean": np.ones(6), "std": np.full(6, 2.0), "min": np.zeros(6)},
                "action": {"mean": np.zeros(6), "std": np.ones(6)},
                "observation.images.top": {"mean": np.full((3, 1, 1), 0.5), "std": np.full((3, 1, 1), 0.1)}}
-    stats = act.act_norm_stats(dataset, config)
+    stats = act.dataset_norm_stats(dataset, config)
     np.testing.assert_allclose(stats["observation.images.top"]["mean"].reshape(3), IMAGENET_MEAN)
     np.testing.assert_allclose(stats["observation.images.top"]["std"].reshape(3), IMAGENET_STD)
     assert "min" in stats["observation.state"]  # other statistics are kept, as LeRobot's processor files do
-    own = act.act_norm_stats(dataset, config, use_imagenet_stats=False)
+    own = act.dataset_norm_stats(dataset, config, use_imagenet_stats=False)
     np.testing.assert_allclose(own["observation.images.top"]["mean"].reshape(3), 0.5)
-    state, images, _ = act.normalize_inputs(config, stats, {
+    state, images, _ = act.normalize_inputs(with_norm_stats({}, stats), {
         "observation.state": np.full((1, 6), 5.0, np.float32),
-        "observation.images.top": np.full((1, 2, 2, 3), 255, np.uint8)})
+        "observation.images.top": np.full((1, 2, 2, 3), 255, np.uint8)}, config=config)
     np.testing.assert_allclose(state, (5.0 - 1.0) / (2.0 + 1e-8))
     np.testing.assert_allclose(images[0][0, 0, 0], (1.0 - np.array(IMAGENET_MEAN)) / (np.array(IMAGENET_STD) + 1e-8),
                                rtol=1e-6)
     with pytest.raises(act.ACTConfigError, match=r"'action'.*mean"):
-        act.act_norm_stats({"observation.state": dataset["observation.state"]}, config)
+        act.dataset_norm_stats({"observation.state": dataset["observation.state"]}, config)
     with pytest.raises(act.ACTConfigError, match="expected 6"):
-        act.act_norm_stats(dict(dataset, action={"mean": np.zeros(5), "std": np.ones(5)}), config)
+        act.dataset_norm_stats(dict(dataset, action={"mean": np.zeros(5), "std": np.ones(5)}), config)
+    # The statistics travel in the variables; variables without them are a clear error, not unnormalised inputs.
+    obs = {"observation.state": np.zeros((1, 6), np.float32), "observation.images.top": np.zeros((1, 2, 2, 3))}
+    with pytest.raises(NormStatsError, match="with_norm_stats"):
+        act.normalize_inputs({}, obs, config=config)
+    with pytest.raises(NormStatsError, match="'observation.state'.*'mean' and 'std'"):
+        act.normalize_inputs(with_norm_stats({}, {"action": stats["action"]}), obs, config=config)
 
 
 def test_padded_actions_are_masked_and_gradients_reach_every_trainable_part(tiny):
-    config, params, constants, stats, batch, golden = tiny
+    config, variables, stats, batch, golden = tiny
+    params = variables["params"]
     noise = golden["train.epsilon"]
 
     @jax.jit
     def loss_and_grad(params, batch):
-        return jax.value_and_grad(act.act_loss, has_aux=True)(params, batch, jax.random.key(0), config,
-                                                              constants=constants, norm_stats=stats,
-                                                              latent_noise=noise)
+        def loss(params):
+            return act.loss({**variables, "params": params}, batch, jax.random.key(0), config=config,
+                            latent_noise=noise)
+
+        return jax.value_and_grad(loss, has_aux=True)(params)
 
     with jax.default_matmul_precision("highest"):
         (loss, metrics), grads = loss_and_grad(params, batch)
@@ -161,28 +171,31 @@ def test_padded_actions_are_masked_and_gradients_reach_every_trainable_part(tiny
 
 
 def test_eval_mode_is_deterministic_and_skips_the_vae(tiny):
-    config, params, constants, stats, batch, _ = tiny
-    eval_loss = jax.jit(lambda p, b, r: act.act_loss(p, b, r, config, train=False, constants=constants,
-                                                     norm_stats=stats))
-    a = eval_loss(params, batch, jax.random.key(1))
-    b = eval_loss(params, batch, jax.random.key(2))
-    assert set(a[1]) == {"l1_loss", "loss"}
+    config, variables, stats, batch, _ = tiny
+    eval_loss = jax.jit(lambda v, b, r: act.loss(v, b, r, False, config=config))
+    a = eval_loss(variables, batch, jax.random.key(1))
+    b = eval_loss(variables, batch, jax.random.key(2))
+    assert set(a[1]) == {"l1_loss", "loss", "mae"}
     np.testing.assert_allclose(a[0], b[0], rtol=1e-6)  # the rng plays no part in eval mode
+    # mae: the raw-unit error of what chunk() predicts, over the valid steps.
+    chunk = np.asarray(act.chunk(variables, batch, config=config))
+    valid = ~batch["action_is_pad"][..., None]
+    want = np.sum(np.abs(chunk - batch["action"]) * valid) / (valid.sum() * config.action_dim)
+    np.testing.assert_allclose(a[1]["mae"], want, rtol=1e-5)
     with pytest.raises(ValueError, match="needs an rng"):
-        act.act_apply(params, constants, config, jnp.zeros((1, 6)), (), train=True)
+        act.act_apply(variables["params"], variables["constants"], config, jnp.zeros((1, 6)), (), train=True)
 
 
 def test_hashed_dropout_switch_changes_only_the_training_draws(tiny, monkeypatch):
     """act.HASHED_DROPOUT (on by default) uses the hashed dropout instead of flax's: training losses stay seedable
     and differ by seed, the eval loss is the same function."""
-    config, params, constants, stats, batch, golden = tiny
+    config, variables, stats, batch, golden = tiny
     config = dataclasses.replace(config, dropout=0.1)
 
     def losses():
-        train_loss = jax.jit(lambda r: act.act_loss(params, batch, r, config, constants=constants,
-                                                    norm_stats=stats, latent_noise=golden["train.epsilon"])[0])
-        eval_loss = act.act_loss(params, batch, jax.random.key(0), config, train=False, constants=constants,
-                                 norm_stats=stats)[0]
+        train_loss = jax.jit(lambda r: act.loss(variables, batch, r, config=config,
+                                                latent_noise=golden["train.epsilon"])[0])
+        eval_loss = act.loss(variables, batch, jax.random.key(0), False, config=config)[0]
         return [float(train_loss(jax.random.key(i))) for i in (0, 0, 1)], float(eval_loss)
 
     assert act.HASHED_DROPOUT  # the default
@@ -215,10 +228,10 @@ def test_hashed_dropout_falls_back_to_flax_dropout_past_the_mask_index_limit(mon
 
 
 def test_bfloat16_compute_is_close_to_float32(tiny):
-    config, params, constants, stats, batch, golden = tiny
+    config, variables, stats, batch, golden = tiny
     obs = {k: v for k, v in batch.items() if k.startswith("observation.")}
     half = dataclasses.replace(config, compute_dtype="bfloat16")
-    chunk = jax.jit(lambda p, o: act.act_chunk(p, half, stats, o, constants=constants))(params, obs)
+    chunk = jax.jit(lambda v, o: act.chunk(v, o, config=half))(variables, obs)
     assert chunk.dtype == jnp.float32  # outputs (and params) stay float32
     want = golden["eval.action_chunk"]
     assert np.abs(np.asarray(chunk) - want).max() / np.abs(want).max() < 0.05
@@ -229,11 +242,12 @@ def test_init_act_loads_a_local_backbone_file_and_uses_lerobots_init(tmp_path):
     shapes = jax.eval_shape(resnet.init_resnet18, jax.random.key(0))
     backbone = jax.tree.map(lambda s: rng.uniform(0.5, 1.5, s.shape).astype(np.float32), shapes)
     path = tmp_path / "resnet18-generated.safetensors"
-    write_safetensors(path, resnet.flax_to_torchvision(backbone))
+    write_safetensors(path, torchvision_io.flax_to_torchvision(backbone))
     config = act.ACTConfig(dim_model=64, n_heads=4, dim_feedforward=96, n_encoder_layers=1,
                            n_vae_encoder_layers=1, latent_dim=8, chunk_size=5, n_action_steps=5,
                            image_keys=("observation.images.top",), image_shapes=((32, 32),))
-    params, constants = act.init_act(jax.random.key(0), config, backbone_weights=path, image_size=(32, 32))
+    variables = registry.init_variables("act", config, seed=0, backbone_weights=path)
+    params, constants = variables["params"], variables["constants"]
     np.testing.assert_array_equal(params["backbone"]["layer2_0"]["downsample_conv"]["kernel"],
                                   backbone["params"]["layer2_0"]["downsample_conv"]["kernel"])
     np.testing.assert_array_equal(constants["backbone"]["bn1"]["running_var"], backbone["constants"]["bn1"]["running_var"])
@@ -250,16 +264,16 @@ def test_init_act_loads_a_local_backbone_file_and_uses_lerobots_init(tmp_path):
     assert 0.9 / math.sqrt(d) < vae_out <= 1 / math.sqrt(d) < main_out <= math.sqrt(6 / (2 * d))
     assert np.std(params["decoder_pos_embed"]["embedding"]) == pytest.approx(1.0, rel=0.1)  # N(0, 1)
     with pytest.raises(act.ACTConfigError, match="no cameras"):
-        act.init_act(jax.random.key(0), dataclasses.replace(config, image_keys=(), image_shapes=(),
-                                                            env_state_dim=2), backbone_weights=path)
+        act.init(jax.random.key(0), dataclasses.replace(config, image_keys=(), image_shapes=(), env_state_dim=2),
+                 backbone=torchvision_io.load_torchvision_resnet18(path))
 
 
 def test_policy_from_config_and_its_save_load(tiny, tmp_path):
-    config, params, constants, stats, _, _ = tiny
-    policy = act.make_act_policy(config, params, constants, stats)
+    config, variables, stats, _, _ = tiny
+    policy = registry.build_policy("act", config, variables, stats)
     assert isinstance(policy, Policy) and policy.execution == Execution(n_action_steps=config.n_action_steps)
     ensembling = dataclasses.replace(config, temporal_ensemble_coeff=0.01, n_action_steps=1)
-    assert act.make_act_policy(ensembling, params, constants, stats).execution.mode == "ensemble"
+    assert registry.build_policy("act", ensembling, variables, stats).execution.mode == "ensemble"
     policy.save(tmp_path / "policy")
     loaded = Policy.load(tmp_path / "policy")
     assert loaded.model_config == config and loaded.spec == policy.spec

@@ -1,20 +1,31 @@
 """The study's BC: architecture, ResNet-18 encoders with torchvision weights, loss, chunked variant, saved policies."""
 
+import functools
+
 import jax
 import numpy as np
 import pytest
 from safetensors.numpy import save_file
 
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, OBS_STATE
-from jaxact.models.bc import BCConfig, bc_chunk, bc_init, bc_loss_fn, make_bc_policy
-from jaxact.models.policy import Execution, Policy, PolicyError, prepare_observation
-from jaxact.models.resnet import flax_to_torchvision, init_resnet18
+from jaxact.models import bc, registry
+from jaxact.models.bc import BCConfig
+from jaxact.models.normalize import with_norm_stats
+from jaxact.models.policy import Execution, Policy, PolicyError
+from jaxact.models.resnet import init_resnet18
+from jaxact.models.torchvision_io import flax_to_torchvision
 from jaxact.models.train import BatchSpec
 
 NORM_STATS = {
     OBS_STATE: {"mean": np.linspace(-10, 10, 6).astype(np.float32), "std": np.full(6, 20.0, np.float32)},
     ACTION: {"mean": np.linspace(0, 5, 6).astype(np.float32), "std": np.full(6, 4.0, np.float32)},
 }
+
+
+def variables_for(config, seed=0, backbone=None, norm_stats=NORM_STATS):
+    """Fresh BC variables with the statistics attached."""
+    return with_norm_stats(bc.init(jax.random.key(seed), config, backbone=backbone),
+                           bc.dataset_norm_stats(norm_stats, config))
 
 
 def raw_batch(batch_size=3, horizon=1, image_sizes=((48, 64), (32, 48)), seed=0):
@@ -33,7 +44,7 @@ def test_study_architecture_and_parameter_count():
     config = BCConfig.study()
     assert (config.image_size, config.hidden_dims, config.dropout, config.ema_alpha) == ((224, 224), (512, 256),
                                                                                        0.1, 0.5)
-    shapes = jax.eval_shape(lambda key: bc_init(key, config), jax.random.key(0))
+    shapes = jax.eval_shape(lambda key: bc.init(key, config), jax.random.key(0))
     params = shapes["params"]
     head = params["head"]
     assert head["dense_0"]["kernel"].shape == (512 + 512 + 6, 512)
@@ -55,13 +66,13 @@ def test_resnet18_encoders_load_torchvision_weights_and_predict(tmp_path):
     path = tmp_path / "resnet18.safetensors"
     save_file(weights, str(path))
     config = BCConfig(image_size=(32, 32), pretrained_backbone=str(path))
-    variables = bc_init(jax.random.key(0), config)
+    variables = registry.init_variables("bc", config, seed=0)  # reads config.pretrained_backbone
     for encoder in ("backbone_top", "backbone_wrist"):
         loaded = flax_to_torchvision({"params": variables["params"][encoder],
                                       "constants": variables["constants"][encoder]})
         for key, value in weights.items():
             np.testing.assert_array_equal(loaded[key], value, err_msg=f"{encoder} {key}")
-    policy = make_bc_policy(config, variables, NORM_STATS)
+    policy = registry.build_policy("bc", config, variables, NORM_STATS)
     batch = raw_batch()  # 48x64 and 32x48 cameras: resized to 32x32 inside
     chunk = policy.predict_chunk(batch)
     assert chunk.shape == (3, 1, 6) and np.all(np.isfinite(chunk))
@@ -70,12 +81,12 @@ def test_resnet18_encoders_load_torchvision_weights_and_predict(tmp_path):
 
 def test_loss_is_masked_mse_in_normalised_units_and_mae_in_raw_units():
     config = BCConfig.tiny(chunk_size=4, n_action_steps=4)
-    variables = bc_init(jax.random.key(1), config)
-    loss_fn = jax.jit(bc_loss_fn(config, NORM_STATS), static_argnums=3)
+    variables = variables_for(config, seed=1)
+    loss_fn = jax.jit(functools.partial(bc.loss, config=config), static_argnums=3)
     batch = raw_batch(horizon=6)  # the loader may give more steps than the model predicts
     batch[ACTION_IS_PAD][:, 3:] = True
     loss, metrics = loss_fn(variables, batch, jax.random.key(0), False)
-    chunk_fn = jax.jit(lambda v, b: bc_chunk(v, config, NORM_STATS, prepare_observation(b, config.spec())))
+    chunk_fn = jax.jit(lambda v, b: bc.chunk(v, b, config=config))
     predicted = np.asarray(chunk_fn(variables, {k: batch[k] for k in (OBS_STATE, CAMERA_TOP, CAMERA_WRIST)}))
     target = batch[ACTION][:, :4]
     valid = ~batch[ACTION_IS_PAD][:, :4, None]
@@ -93,7 +104,7 @@ def test_loss_is_masked_mse_in_normalised_units_and_mae_in_raw_units():
 def test_chunked_variant_executes_its_chunk_as_a_queue():
     config = BCConfig.chunked(chunk_size=4, backbone="tiny", image_size=(32, 32), hidden_dims=(16,))
     assert config.execution() == Execution(n_action_steps=4)
-    policy = make_bc_policy(config, bc_init(jax.random.key(2), config), NORM_STATS)
+    policy = registry.build_policy("bc", config, bc.init(jax.random.key(2), config), NORM_STATS)
     observations = [raw_batch(seed=t, image_sizes=((32, 32), (32, 32))) for t in range(5)]
     first_chunk = policy.predict_chunk(observations[0])
     policy.reset()
@@ -104,7 +115,7 @@ def test_chunked_variant_executes_its_chunk_as_a_queue():
 
 def test_saved_policy_round_trip(tmp_path):
     config = BCConfig.tiny()
-    policy = make_bc_policy(config, bc_init(jax.random.key(4), config), NORM_STATS)
+    policy = registry.build_policy("bc", config, bc.init(jax.random.key(4), config), NORM_STATS)
     policy.save(tmp_path / "policy")
     assert sorted(p.name for p in (tmp_path / "policy").iterdir()) == ["norm_stats.json", "params.msgpack",
                                                                        "policy.json"]
@@ -132,13 +143,15 @@ def test_bad_inputs_are_clear_errors():
         BCConfig(backbone="vit")
     with pytest.raises(PolicyError, match="n_action_steps <= chunk_size"):
         BCConfig(chunk_size=2, n_action_steps=3)
+    wrong = {OBS_STATE: NORM_STATS[OBS_STATE], ACTION: {"mean": np.zeros(3), "std": np.ones(3)}}
     with pytest.raises(PolicyError, match=r"norm stats for 'action' have shape \(3,\)"):
-        bc_loss_fn(BCConfig.tiny(), {OBS_STATE: NORM_STATS[OBS_STATE],
-                                     ACTION: {"mean": np.zeros(3), "std": np.ones(3)}})
+        bc.dataset_norm_stats(wrong, BCConfig.tiny())
     config = BCConfig.tiny(chunk_size=4, n_action_steps=4)
+    with pytest.raises(ValueError, match=r"norm stats for 'action' have shape \(3,\)"):  # checked when traced too
+        bc.loss(with_norm_stats(bc.init(jax.random.key(0), config), wrong), raw_batch(horizon=4), jax.random.key(0),
+                False, config=config)
     with pytest.raises(PolicyError, match="action_horizon >= chunk_size"):
-        bc_loss_fn(config, NORM_STATS)(bc_init(jax.random.key(0), config), raw_batch(horizon=2), jax.random.key(0),
-                                       False)
+        bc.loss(variables_for(config), raw_batch(horizon=2), jax.random.key(0), False, config=config)
 
 
 def test_fake_batches_fit_the_model_spec():
@@ -146,6 +159,6 @@ def test_fake_batches_fit_the_model_spec():
     batch = spec.fake_batch(np.random.default_rng(0), 5)
     assert batch[ACTION].shape == (5, 4, 6) and batch[CAMERA_TOP].dtype == np.uint8
     config = BCConfig.tiny(chunk_size=4, n_action_steps=4)
-    loss, _ = bc_loss_fn(config, spec.norm_stats())(bc_init(jax.random.key(0), config), batch, jax.random.key(0),
-                                                   False)
+    loss, _ = bc.loss(variables_for(config, norm_stats=spec.norm_stats()), batch, jax.random.key(0), False,
+                      config=config)
     assert np.isfinite(float(loss))

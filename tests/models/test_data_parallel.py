@@ -2,20 +2,22 @@
 tests/conftest.py) give the single-device run's losses and parameters; batches are split, never silently
 replicated; the host batch becomes a global array through the same code a multi-process job runs."""
 
+import functools
+
 import jax
 import numpy as np
 import pytest
 
 from jaxact.features import CAMERA_TOP, CAMERA_WRIST
-from jaxact.models import act
-from jaxact.models.bc import BCConfig, bc_init, bc_loss_fn
+from jaxact.models import act, bc
+from jaxact.models.bc import BCConfig
+from jaxact.models.normalize import with_norm_stats
 from jaxact.models.train import (
     DATA_AXIS,
     BatchSpec,
     FakeLoader,
     TrainConfig,
     TrainConfigError,
-    act_loss_fn,
     fit,
     make_mesh,
     make_optimizer,
@@ -70,8 +72,9 @@ def test_bc_fit_on_two_devices_equals_one_device(tmp_path):
     assert jax.local_device_count() == 2, "tests/conftest.py forces 2 host devices"
     config = TrainConfig.bc_study(batch_size=4, steps=3, log_every=1, save_every=100, lr=1e-3, backbone_lr=1e-3,
                                   early_stopping_patience=None)
-    loss_fn = bc_loss_fn(BC_TINY, BC_SPEC.norm_stats())
-    _assert_same_run(_fit_twice(tmp_path, loss_fn, bc_init(jax.random.key(0), BC_TINY), BC_SPEC, config), 1e-4, 1e-6)
+    variables = with_norm_stats(bc.init(jax.random.key(0), BC_TINY), bc.dataset_norm_stats(BC_SPEC.norm_stats(), BC_TINY))
+    loss_fn = functools.partial(bc.loss, config=BC_TINY)
+    _assert_same_run(_fit_twice(tmp_path, loss_fn, variables, BC_SPEC, config), 1e-4, 1e-6)
 
 
 def test_act_fit_on_two_devices_equals_one_device(tmp_path):
@@ -81,10 +84,10 @@ def test_act_fit_on_two_devices_equals_one_device(tmp_path):
     # step; a larger eps keeps such updates proportional to g and the comparison tight.
     config = TrainConfig.act_study(batch_size=4, steps=3, log_every=1, save_every=100, lr=1e-3, backbone_lr=1e-3,
                                    adam_eps=1e-4)
-    norm_stats = act.act_norm_stats(ACT_SPEC.norm_stats(), ACT_TINY)
-    params, constants = act.init_act(jax.random.key(0), ACT_TINY)
-    variables = {"params": params, "constants": constants}
-    _assert_same_run(_fit_twice(tmp_path, act_loss_fn(ACT_TINY, norm_stats), variables, ACT_SPEC, config), 2e-4, 5e-5)
+    variables = with_norm_stats(act.init(jax.random.key(0), ACT_TINY),
+                                act.dataset_norm_stats(ACT_SPEC.norm_stats(), ACT_TINY))
+    loss_fn = functools.partial(act.loss, config=ACT_TINY)
+    _assert_same_run(_fit_twice(tmp_path, loss_fn, variables, ACT_SPEC, config), 2e-4, 5e-5)
 
 
 def _linear_loss(variables, batch, rng, train):

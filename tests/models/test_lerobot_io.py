@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxact.models import act, lerobot_io
+from jaxact.models import act, lerobot_io, registry
 from jaxact.models.policy import Execution, Policy
 from jaxact.models.tensor_files import read_safetensors, write_safetensors
 
@@ -55,7 +55,7 @@ def loaded06():
 
 @pytest.fixture(scope="module")
 def policy06():
-    return act.load_lerobot(TINY06 / "pretrained_model")
+    return lerobot_io.load_lerobot(TINY06 / "pretrained_model")
 
 
 def test_golden_uint8_images_are_lerobots_float_inputs(golden06):
@@ -65,7 +65,8 @@ def test_golden_uint8_images_are_lerobots_float_inputs(golden06):
 
 
 def test_config_and_stats_from_lerobot06(loaded06):
-    config, params, constants, stats = loaded06
+    config, variables, stats = loaded06
+    params, constants = variables["params"], variables["constants"]
     assert config.dim_model == 64 and config.n_heads == 4 and config.chunk_size == 10
     assert config.image_keys == ("observation.images.top", "observation.images.wrist")
     assert config.image_shapes == ((48, 64), (32, 48))
@@ -92,41 +93,40 @@ def test_predict_chunk_matches_lerobot06(policy06, golden06):
 
 
 def _loss_fn(config, train=True, l1_reduction=None):
-    """act_loss jitted for one config (config and mode static; the rest are explicit pytrees)."""
-    return jax.jit(lambda params, batch, constants, stats, noise: act.act_loss(
-        params, batch, jax.random.key(0), config, train, constants=constants, norm_stats=stats,
-        l1_reduction=l1_reduction, latent_noise=noise))
+    """act.loss jitted for one config (config and mode static; the rest are explicit pytrees)."""
+    return jax.jit(lambda variables, batch, noise: act.loss(
+        variables, batch, jax.random.key(0), train, config=config, l1_reduction=l1_reduction, latent_noise=noise))
 
 
 def test_training_and_validation_loss_match_lerobot06(loaded06, golden06):
-    config, params, constants, stats = loaded06
+    config, variables, stats = loaded06
     batch = dict(raw_observation(golden06), action=golden06["inputs.action"],
                  action_is_pad=golden06["inputs.action_is_pad"])
     assert batch["action_is_pad"].any(), "the golden batch must contain padding to test the L1 reduction"
     no_dropout = dataclasses.replace(config, dropout=0.0)  # the golden's train pass ran with dropout disabled
     with jax.default_matmul_precision("highest"):
-        loss, metrics = _loss_fn(no_dropout)(params, batch, constants, stats, golden06["train.epsilon"])
-        eval_loss, eval_metrics = _loss_fn(config, train=False)(params, batch, constants, stats, None)
+        loss, metrics = _loss_fn(no_dropout)(variables, batch, golden06["train.epsilon"])
+        eval_loss, eval_metrics = _loss_fn(config, train=False)(variables, batch, None)
     assert rel_error(metrics["l1_loss"], golden06["train.l1_loss"]) <= RTOL
     assert rel_error(metrics["kld_loss"], golden06["train.kld_loss"]) <= RTOL
     assert rel_error(loss, golden06["train.loss"]) <= RTOL
     assert rel_error(eval_loss, golden06["eval_loss.loss"]) <= RTOL
-    assert set(eval_metrics) == {"l1_loss", "loss"}  # eval: z = 0, no KL term
+    assert set(eval_metrics) == {"l1_loss", "loss", "mae"}  # eval: z = 0, no KL term
 
 
 def test_legacy_lerobot03_layout(golden03, golden06):
-    config, params, constants, stats = lerobot_io.read_lerobot(TINY03 / "pretrained_model")
+    config, variables, stats = lerobot_io.read_lerobot(TINY03 / "pretrained_model")
     assert not (TINY03 / "pretrained_model" / lerobot_io.PREPROCESSOR_FILE).exists()
     np.testing.assert_allclose(stats["observation.images.wrist"]["mean"].reshape(3), [0.485, 0.456, 0.406],
                                rtol=1e-6)
-    policy = act.make_act_policy(config, params, constants, stats)
+    policy = registry.build_policy("act", config, variables, stats)
     with jax.default_matmul_precision("highest"):
         chunk = policy.predict_chunk(raw_observation(golden03))
         batch = dict(raw_observation(golden03), action=golden03["inputs.action"],
                      action_is_pad=golden03["inputs.action_is_pad"])
         # lerobot 0.3.3 averages L1 over all elements, padded ones included.
         loss, metrics = _loss_fn(dataclasses.replace(config, dropout=0.0), l1_reduction="mean")(
-            params, batch, constants, stats, golden03["train.epsilon"])
+            variables, batch, golden03["train.epsilon"])
     assert rel_error(chunk, golden03["eval.action_chunk"]) <= RTOL
     assert rel_error(metrics["l1_loss"], golden03["train.l1_loss"]) <= RTOL
     assert rel_error(loss, golden03["train.loss"]) <= RTOL
@@ -136,7 +136,7 @@ def test_legacy_lerobot03_layout(golden03, golden06):
 
 
 def test_save_lerobot_round_trip_is_exact(policy06, tmp_path):
-    out = act.save_lerobot(policy06, tmp_path / "pretrained_model")
+    out = lerobot_io.save_lerobot(policy06, tmp_path / "pretrained_model")
     original = read_safetensors(TINY06 / "pretrained_model" / "model.safetensors")
     written = read_safetensors(out / "model.safetensors")
     assert sorted(written) == sorted(k for k in original if not k.endswith("num_batches_tracked"))
@@ -152,18 +152,18 @@ def test_save_lerobot_round_trip_is_exact(policy06, tmp_path):
     for name in (lerobot_io.PREPROCESSOR_FILE, lerobot_io.POSTPROCESSOR_FILE):
         assert json.loads((out / name).read_text()) == json.loads((TINY06 / "pretrained_model" / name).read_text())
     # What was written loads back to the same variables.
-    config, params, constants, stats = lerobot_io.read_lerobot(out)
+    config, variables, stats = lerobot_io.read_lerobot(out)
     assert config == policy06.model_config
-    jax.tree.map(np.testing.assert_array_equal, params, jax.device_get(policy06.params["params"]))
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(variables), jax.device_get(policy06.params))
     with pytest.raises(lerobot_io.LeRobotCheckpointError, match="refusing to overwrite"):
-        act.save_lerobot(policy06, out)
+        lerobot_io.save_lerobot(policy06, out)
 
 
 def test_default_config_json_round_trips():
     data = json.loads((FIXTURES / "lerobot06_default_config" / "config.json").read_text())
-    config = act.ACTConfig.from_lerobot_json(FIXTURES / "lerobot06_default_config")
+    config = lerobot_io.config_from_lerobot(FIXTURES / "lerobot06_default_config")
     assert config == act.ACTConfig()
-    written = config.to_lerobot_json()
+    written = lerobot_io.config_to_lerobot(config)
     assert list(written) == list(data)
     assert {k: v for k, v in written.items() if k != "push_to_hub"} == {k: v for k, v in data.items()
                                                                         if k != "push_to_hub"}
@@ -210,7 +210,7 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path):
         lerobot_io.read_lerobot(folder)
 
     with pytest.raises(lerobot_io.LeRobotCheckpointError, match="not a folder"):
-        act.load_lerobot(tmp_path / "nowhere")
+        lerobot_io.load_lerobot(tmp_path / "nowhere")
 
 
 def test_legacy_buffers_left_at_inf_are_refused(tmp_path):
@@ -226,9 +226,9 @@ def test_legacy_buffers_left_at_inf_are_refused(tmp_path):
 
 
 def _random_variables(config, seed=0):
-    """Random arrays with the shapes of init_act(config) (no model run)."""
+    """Random arrays with the shapes of act.init(config) (no model run)."""
     rng = np.random.default_rng(seed)
-    shapes = jax.eval_shape(lambda key: act.init_act(key, config), jax.random.key(0))
+    shapes = jax.eval_shape(lambda key: act.init(key, config), jax.random.key(0))
     return jax.tree.map(lambda s: rng.standard_normal(s.shape).astype(np.float32), shapes)
 
 
@@ -239,8 +239,9 @@ def _random_variables(config, seed=0):
     act.ACTConfig(use_vae=False, dim_model=64, n_heads=4),
 ], ids=["default", "pre_norm_env_state", "no_vae"])
 def test_state_dict_mapping_is_a_bijection(config):
-    params, constants = _random_variables(config)
-    tensors = lerobot_io.flax_to_torch_state_dict(params, constants, config)
+    variables = _random_variables(config)
+    params, constants = variables["params"], variables["constants"]
+    tensors = lerobot_io.flax_to_torch_state_dict(variables, config)
     if config == act.ACTConfig():
         assert len(tensors) == 234  # LeRobot's state_dict for the default config
         assert tensors["model.vae_encoder_pos_enc"].shape == (1, 102, 512)
@@ -252,9 +253,8 @@ def test_state_dict_mapping_is_a_bijection(config):
         assert "model.encoder_env_state_input_proj.weight" in tensors
     if not config.use_vae:
         assert not any(k.startswith("model.vae_encoder") for k in tensors)
-    back_params, back_constants = lerobot_io.torch_state_dict_to_flax(tensors, config)
-    jax.tree.map(np.testing.assert_array_equal, back_params, params)
-    jax.tree.map(np.testing.assert_array_equal, back_constants, constants)
+    back = lerobot_io.torch_state_dict_to_flax(tensors, config)
+    jax.tree.map(np.testing.assert_array_equal, back, variables)
     # q/k/v are the row blocks of in_proj_weight, in that order, transposed and split into heads.
     attn = params["encoder"]["layers_0"]["self_attn"]
     packed = tensors["model.encoder.layers.0.self_attn.in_proj_weight"]

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxact.models import resnet
+from jaxact.models import resnet, torchvision_io
 from jaxact.models.tensor_files import (
     TensorFileError,
     read_safetensors,
@@ -88,7 +88,7 @@ def _torchvision_state_dict(seed=0):
     """A random state dict with every tensor torchvision's resnet18 has, in its layouts (incl. fc, counters)."""
     rng = np.random.default_rng(seed)
     variables = jax.eval_shape(resnet.init_resnet18, jax.random.key(0))
-    template = resnet.flax_to_torchvision(
+    template = torchvision_io.flax_to_torchvision(
         jax.tree.map(lambda s: np.zeros(s.shape, np.float32), variables)
     )
     state_dict = {}
@@ -164,7 +164,7 @@ def out_shape_of(h, w):
 
 def test_forward_matches_float64_reference_with_odd_sizes():
     state_dict = _torchvision_state_dict()
-    variables = resnet.torchvision_to_flax(state_dict)
+    variables = torchvision_io.torchvision_to_flax(state_dict)
     images = np.random.default_rng(1).standard_normal((2, 37, 50, 3)).astype(np.float32)
     with jax.default_matmul_precision("highest"):
         got = np.asarray(jax.jit(resnet.ResNet18().apply)(variables, images))
@@ -174,7 +174,7 @@ def test_forward_matches_float64_reference_with_odd_sizes():
 
 
 def test_bfloat16_compute_keeps_float32_params_and_stays_close():
-    variables = resnet.torchvision_to_flax(_torchvision_state_dict())
+    variables = torchvision_io.torchvision_to_flax(_torchvision_state_dict())
     images = np.random.default_rng(2).standard_normal((1, 40, 40, 3)).astype(np.float32)
     full = jax.jit(resnet.ResNet18().apply)(variables, images)
     half = jax.jit(resnet.ResNet18(dtype=jnp.bfloat16).apply)(variables, images)
@@ -313,16 +313,16 @@ def test_load_torchvision_pth_and_safetensors(tmp_path):
     write_torch_pth(pth, state_dict)
     st = tmp_path / "resnet18-test.safetensors"
     write_safetensors(st, {k: v for k, v in state_dict.items() if not k.endswith("num_batches_tracked")})
-    from_pth = resnet.load_torchvision_resnet18(pth)
-    from_st = resnet.load_torchvision_resnet18(st)
-    want = resnet.torchvision_to_flax(state_dict)
+    from_pth = torchvision_io.load_torchvision_resnet18(pth)
+    from_st = torchvision_io.load_torchvision_resnet18(st)
+    want = torchvision_io.torchvision_to_flax(state_dict)
     for got in (from_pth, from_st):
         assert jax.tree.structure(got) == jax.tree.structure(want)
         jax.tree.map(np.testing.assert_array_equal, got, want)
     # conv1: torch (O, I, kh, kw) -> Flax (kh, kw, I, O)
     np.testing.assert_array_equal(from_pth["params"]["conv1"]["kernel"][2, 5, 1, 7],
                                   state_dict["conv1.weight"][7, 1, 2, 5])
-    np.testing.assert_array_equal(resnet.flax_to_torchvision(from_pth)["layer3.0.downsample.0.weight"],
+    np.testing.assert_array_equal(torchvision_io.flax_to_torchvision(from_pth)["layer3.0.downsample.0.weight"],
                                   state_dict["layer3.0.downsample.0.weight"])
 
 
@@ -361,9 +361,9 @@ def test_pth_reader_refuses_code_and_legacy_files(tmp_path):
     with pytest.raises(TensorFileError, match="data.pkl"):
         read_torch_state_dict(broken)
     with pytest.raises(TensorFileError, match="no such"):
-        resnet.load_torchvision_resnet18(tmp_path / "missing.pth")
+        torchvision_io.load_torchvision_resnet18(tmp_path / "missing.pth")
     with pytest.raises(TensorFileError, match="suffix"):
-        resnet.load_torchvision_resnet18(tmp_path / "weights.npz")
+        torchvision_io.load_torchvision_resnet18(tmp_path / "weights.npz")
 
 
 def test_missing_extra_or_misshapen_tensors_are_named(tmp_path):
@@ -371,16 +371,16 @@ def test_missing_extra_or_misshapen_tensors_are_named(tmp_path):
     incomplete = dict(state_dict)
     del incomplete["layer2.0.downsample.1.running_var"]
     with pytest.raises(ValueError, match=r"layer2\.0\.downsample\.1\.running_var"):
-        resnet.torchvision_to_flax(incomplete, source="mine.pth")
+        torchvision_io.torchvision_to_flax(incomplete, source="mine.pth")
     wrong = dict(state_dict)
     wrong["layer1.0.conv1.weight"] = np.zeros((64, 64, 1, 3), np.float32)
     with pytest.raises(ValueError, match=r"mine\.pth: layer1\.0\.conv1\.weight has shape \(64, 64, 1, 3\)"):
-        resnet.torchvision_to_flax(wrong, source="mine.pth")
+        torchvision_io.torchvision_to_flax(wrong, source="mine.pth")
     extra = dict(state_dict, **{"layer5.0.conv1.weight": np.zeros(1, np.float32)})
     with pytest.raises(ValueError, match="layer5"):
-        resnet.torchvision_to_flax(extra)
+        torchvision_io.torchvision_to_flax(extra)
     prefixed = {f"model.backbone.{k}": v for k, v in state_dict.items()}
-    got = resnet.torchvision_to_flax(prefixed, prefix="model.backbone.")
+    got = torchvision_io.torchvision_to_flax(prefixed, prefix="model.backbone.")
     np.testing.assert_array_equal(got["params"]["layer4_1"]["conv2"]["kernel"],
                                   state_dict["layer4.1.conv2.weight"].transpose(2, 3, 1, 0))
 

@@ -1,5 +1,6 @@
 """The training step and loop: one compile, learning, bf16, data parallel, optimizer numerics, early stopping, logs."""
 
+import functools
 import json
 from pathlib import Path
 import sys
@@ -11,7 +12,9 @@ import optax
 import pytest
 
 from jaxact.features import CAMERA_TOP, CAMERA_WRIST
-from jaxact.models.bc import BCConfig, bc_init, bc_loss_fn
+from jaxact.models import bc
+from jaxact.models.bc import BCConfig
+from jaxact.models.normalize import with_norm_stats
 from jaxact.models.train import (
     BatchSpec,
     FakeLoader,
@@ -32,8 +35,16 @@ BC_TINY = BCConfig.tiny()
 SPEC = BatchSpec((CAMERA_TOP, CAMERA_WRIST), image_size=(32, 32), action_horizon=1)
 
 
+def bc_variables(config=BC_TINY, seed=0):
+    return with_norm_stats(bc.init(jax.random.key(seed), config), bc.dataset_norm_stats(SPEC.norm_stats(), config))
+
+
+def bc_loss_fn(config=BC_TINY):
+    return functools.partial(bc.loss, config=config)
+
+
 def counting_loss_fn(counter):
-    loss_fn = bc_loss_fn(BC_TINY, SPEC.norm_stats())
+    loss_fn = bc_loss_fn()
 
     def traced(variables, batch, rng, train):
         counter.append(train)  # runs only while jax traces
@@ -57,14 +68,14 @@ LINEAR_VARIABLES = {"params": {"w": jnp.zeros((6, 6), jnp.float32)}}
 
 
 def tiny_state(config, seed=0):
-    return create_train_state(bc_init(jax.random.key(seed), BC_TINY), make_optimizer(config), config.seed)
+    return create_train_state(bc_variables(seed=seed), make_optimizer(config), config.seed)
 
 
 def test_fit_compiles_the_train_and_eval_steps_once(tmp_path):
     traces = []
     config = TrainConfig.bc_study(batch_size=4, steps=12, eval_every=4, save_every=100, log_every=3)
     loader = FakeLoader(SPEC, 4, seed=0)
-    result = fit(config, counting_loss_fn(traces), bc_init(jax.random.key(0), BC_TINY), loader,
+    result = fit(config, counting_loss_fn(traces), bc_variables(), loader,
                  val_data=FakeLoader(SPEC, 4, seed=1, num_batches=2), run_dir=tmp_path, progress=False)
     assert result.step == 12
     assert traces.count(True) == 1 and traces.count(False) == 1
@@ -83,7 +94,7 @@ def test_fit_compiles_the_train_and_eval_steps_once(tmp_path):
 def test_loss_decreases_on_a_fixed_batch():
     config = TrainConfig(lr=3e-3, backbone_lr=3e-3, steps=1)
     traces = []
-    loss_fn = bc_loss_fn(BCConfig.tiny(dropout=0.0), SPEC.norm_stats())
+    loss_fn = bc_loss_fn(BCConfig.tiny(dropout=0.0))
     step = make_train_step(lambda *args: traces.append(1) or loss_fn(*args), make_optimizer(config))
     state = step.place_state(tiny_state(config))
     batch = SPEC.fake_batch(np.random.default_rng(0), 8)
@@ -98,7 +109,7 @@ def test_loss_decreases_on_a_fixed_batch():
 
 def test_bfloat16_compute_keeps_float32_master_params():
     seen = []
-    loss_fn = bc_loss_fn(BC_TINY, SPEC.norm_stats())
+    loss_fn = bc_loss_fn()
 
     def spying(variables, batch, rng, train):
         seen.append(jax.tree_util.tree_leaves(variables["params"])[0].dtype)
@@ -118,7 +129,7 @@ def test_bfloat16_compute_keeps_float32_master_params():
 def test_data_parallel_step_equals_the_single_device_step():
     assert jax.local_device_count() >= 2, "tests/conftest.py forces 2 host devices"
     config = TrainConfig(lr=1e-3, backbone_lr=1e-3)
-    loss_fn = bc_loss_fn(BC_TINY, SPEC.norm_stats())
+    loss_fn = bc_loss_fn()
     batch = SPEC.fake_batch(np.random.default_rng(0), 8)
     results = []
     for data_parallel in (False, True):

@@ -1,0 +1,154 @@
+"""The model interface: every registered model module provides the same names, the pipeline trains, saves and
+reloads any of them with no code of its own, and interop sits above the models."""
+
+import ast
+import dataclasses
+import functools
+import inspect
+import types
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxact.features import ACTION, ACTION_IS_PAD, OBS_STATE
+from jaxact.models import normalize, pipeline, registry
+from jaxact.models.policy import Execution, Policy, PolicyError
+from jaxact.models.train import TrainConfig
+
+DATASET = Path(__file__).parents[1] / "fixtures" / "datasets" / "lerobot06_v30_av1"  # 3 episodes, 38 frames
+MODELS_DIR = Path(__file__).parents[2] / "jaxact" / "models"
+INTERFACE = ("init", "dataset_norm_stats", "loss", "chunk", "execution", "config_for_dataset")
+
+
+@pytest.mark.parametrize("model_type", sorted(registry.MODELS))
+def test_every_model_module_provides_the_interface(model_type):
+    module = registry.model_module(model_type)
+    assert module.MODEL_TYPE == model_type and dataclasses.is_dataclass(module.Config)
+    for name in INTERFACE:
+        assert callable(getattr(module, name)), name
+        protocol = inspect.signature(getattr(registry.ModelModule, name))
+        params = [p for p in protocol.parameters.values() if p.name != "self"]
+        got = inspect.signature(getattr(module, name)).parameters
+        for p in params:  # the protocol's arguments, with the same kinds (positional / keyword-only)
+            assert p.name in got and got[p.name].kind == p.kind, (name, p.name)
+    for field in ("image_keys", "state_dim", "action_dim", "chunk_size"):
+        assert field in {f.name for f in dataclasses.fields(module.Config)}
+    assert callable(registry.train_preset(model_type))
+
+
+def test_no_model_module_imports_interop_the_registry_or_training():
+    above = {"jaxact.models.lerobot_io", "jaxact.models.torchvision_io", "jaxact.models.registry",
+             "jaxact.models.pipeline", "jaxact.models.train", "jaxact.models.checkpoint"}
+    for model_type in registry.MODELS:
+        path = MODELS_DIR / f"{registry.model_module(model_type).__name__.rsplit('.', 1)[1]}.py"
+        imported = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                imported |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+            elif isinstance(node, ast.Import):
+                imported |= {a.name for a in node.names}
+        assert not imported & above, (path.name, imported & above)
+
+
+# ------------------------------------------------------------------------------------------ a third model
+@dataclasses.dataclass(frozen=True)
+class LinearConfig:
+    """A linear chunk model over the state (no cameras): what a new model file holds, in a few lines."""
+
+    state_dim: int = 6
+    action_dim: int = 6
+    image_keys: tuple[str, ...] = ()
+    chunk_size: int = 2
+
+    def __post_init__(self):
+        object.__setattr__(self, "image_keys", tuple(self.image_keys))
+
+
+def _linear_module() -> types.ModuleType:
+    module = types.ModuleType("linear_model")
+    module.MODEL_TYPE, module.Config = "linear", LinearConfig
+
+    def init(rng, config, *, backbone=None):
+        del backbone
+        shape = (config.state_dim, config.chunk_size * config.action_dim)
+        return {"params": {"w": 0.01 * jax.random.normal(rng, shape, jnp.float32)}}
+
+    def dataset_norm_stats(dataset_stats, config):
+        return {key: dict(dataset_stats[key]) for key in (OBS_STATE, ACTION)}
+
+    def chunk_normalised(variables, obs, config):
+        state = normalize.normalize(jnp.asarray(obs[OBS_STATE], jnp.float32),
+                                    normalize.stats_of(variables, OBS_STATE, "linear"))
+        out = state @ variables["params"]["w"]
+        return out.reshape(out.shape[0], config.chunk_size, config.action_dim)
+
+    def chunk(variables, obs, *, config):
+        return normalize.unnormalize(chunk_normalised(variables, obs, config),
+                                     normalize.stats_of(variables, ACTION, "linear"))
+
+    def loss(variables, batch, rng, train=True, *, config):
+        del rng, train
+        target = jnp.asarray(batch[ACTION], jnp.float32)[:, :config.chunk_size]
+        valid = ~jnp.asarray(batch[ACTION_IS_PAD], bool)[:, :config.chunk_size, None]
+        error = chunk(variables, batch, config=config) - target
+        count = jnp.maximum(1.0, valid.sum() * config.action_dim)
+        mae = jnp.sum(jnp.abs(error) * valid) / count
+        stats = normalize.stats_of(variables, ACTION, "linear")
+        normalised = normalize.normalize(target, stats)
+        mse = jnp.sum((chunk_normalised(variables, batch, config) - normalised) ** 2 * valid) / count
+        return mse, {"mae": mae}
+
+    def execution(config):
+        return Execution(n_action_steps=config.chunk_size)
+
+    def config_for_dataset(base, overrides, *, camera_shapes, backbone_weights=None):
+        del camera_shapes, backbone_weights
+        return LinearConfig(**{**base, "image_keys": (), **overrides})
+
+    for fn in (init, dataset_norm_stats, loss, chunk, execution, config_for_dataset):
+        setattr(module, fn.__name__, fn)
+    return module
+
+
+def test_a_new_model_is_one_module_and_one_registry_line(tmp_path, monkeypatch):
+    monkeypatch.setitem(registry.MODELS, "linear", registry.ModelEntry(_linear_module(), "act_study"))
+    trained = pipeline.train_policy(DATASET, tmp_path / "run", model_type="linear", model_overrides={},
+                                    train_config=TrainConfig.act_study(steps=3, batch_size=2, log_every=1,
+                                                                       eval_every=3, lr=1e-2, backbone_lr=1e-2),
+                                    split=(2, 1, 0), progress=False)
+    assert trained.fit.step == 3 and trained.fit.best_step == 3 and np.isfinite(trained.fit.best_val_mae)
+    loaded = pipeline.load_policy(tmp_path / "run")
+    assert isinstance(loaded, Policy) and loaded.model_type == "linear" and loaded.model_config == LinearConfig()
+    obs = {OBS_STATE: np.linspace(-30, 30, 12, dtype=np.float32).reshape(2, 6)}
+    np.testing.assert_array_equal(loaded.predict_chunk(obs), trained.policy.predict_chunk(obs))
+    assert loaded.predict_chunk(obs).shape == (2, 2, 6)
+    # The run's checkpoint gives the same policy as the exported folder.
+    from_checkpoint = pipeline.policy_from_checkpoint(tmp_path / "run")
+    np.testing.assert_array_equal(from_checkpoint.predict_chunk(obs), loaded.predict_chunk(obs))
+
+
+def test_unknown_model_types_name_the_registered_ones(tmp_path):
+    with pytest.raises(PolicyError, match=r"model_type 'vit' is unknown; expected one of \['act', 'bc'\]"):
+        pipeline.train_policy(DATASET, tmp_path, model_type="vit", progress=False)
+    with pytest.raises(PolicyError, match="unknown"):
+        registry.config_from_dict("vit", {})
+
+
+def test_statistics_travel_in_the_variables():
+    from jaxact.models import bc
+
+    config = bc.BCConfig.tiny()
+    stats = {OBS_STATE: {"mean": np.full(6, 2.0), "std": np.full(6, 4.0), "min": np.zeros(6)},
+             ACTION: {"mean": np.zeros(6), "std": np.ones(6)}}
+    variables = normalize.with_norm_stats(bc.init(jax.random.key(0), config), stats)
+    assert set(variables[normalize.NORM_STATS][OBS_STATE]) == {"mean", "std"}  # only what the model reads
+    policy = registry.build_policy("bc", config, variables, stats)
+    assert "min" in policy.norm_stats[OBS_STATE]  # every statistic is kept for saving
+    loss = functools.partial(bc.loss, config=config)
+    batch = {OBS_STATE: np.zeros((2, 6), np.float32), ACTION: np.zeros((2, 1, 6), np.float32),
+             **{key: np.zeros((2, 32, 32, 3), np.uint8) for key in config.image_keys}}
+    with pytest.raises(normalize.NormStatsError, match="no 'norm_stats' collection"):
+        loss(bc.init(jax.random.key(0), config), batch, jax.random.key(0), False)
