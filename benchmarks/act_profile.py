@@ -10,18 +10,15 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
 * ``new``: the library as it is (``make_train_step`` + LeRobot's optimizer preset, bf16 compute, fp32 master
   weights), plus a device trace of a few steps summarised as time per step by kernel class and the top kernels
   (``jax.profiler`` + ``ProfileData``; no TensorBoard needed).
-* ``unfused_attention``: ``new`` with the training attention unfused (``act.FUSED_ATTENTION = False``:
-  :func:`jaxact.models.attention.attention`, XLA kernels) instead of the fused Pallas kernels: what those buy.
+* ``unfused_attention``: ``new`` with the training attention unfused (``KernelConfig(dropout_attention="xla")``:
+  :func:`jaxact.models.kernels.attention.attention`, XLA kernels) instead of the fused Pallas kernels: what those
+  buy.
 * ``baseline``: the same step from the code under ``--baseline-root`` (a copy of ``jaxact/`` before the
   speed-ups, e.g. ``git archive <commit> jaxact | tar -x -C .baseline``); skipped when that folder is absent.
-* ``jax_maxpool``: ``new`` with ``flax.linen.max_pool`` (XLA's select-and-scatter backward) instead of
-  ``resnet.max_pool_3x3_s2``: what the custom max-pool backward buys.
-* ``pad_maxpool``: ``new`` with the previous custom max-pool backward (a sum of 9 strided pads, bitwise the same
-  gradient) instead of the parity gather: what the parity gather buys.
 * ``optax_norm``: ``new`` with ``optax.global_norm`` (one reduction per leaf) for the clip's grad norm
   instead of ``train.global_norm`` (groups of 32 concatenated leaves): what the grouped norm buys.
-* ``separate_stem_pool``: ``new`` with the stem's ReLU then max-pool as two ops (``resnet.FUSED_STEM_POOL =
-  False``) instead of the fused ReLU + max-pool that keeps only an int8 index: what the fused one buys.
+* ``separate_stem_pool``: ``new`` with the stem's ReLU then max-pool as two ops (``KernelConfig(stem_pool=
+  "separate")``) instead of the fused ReLU + max-pool that keeps only an int8 index: what the fused one buys.
 * ``param_norm_metric``: ``new`` plus the params' norm computed in every step (as before run 11) instead of on
   demand at logging: what moving it out of the step buys.
 * ``flat_adam``: ``new`` with each Adam of the optimizer wrapped in ``optax.flatten`` (moments as one flat
@@ -31,15 +28,18 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
   learning-rate group (backbone / default), sliced into the model's tree inside the loss, through the library's
   ``make_train_step``: one cast, one clip norm and one Adam update per group instead of per-leaf kernels. The
   library's train state and checkpoints stay per leaf: what a flat parameter layout would buy.
-* ``flax_dropout``: ``new`` with ``act.HASHED_DROPOUT = False`` (flax's ``nn.Dropout`` for the feed-forward and
+* ``flax_dropout``: ``new`` with ``KernelConfig(dropout="flax")`` (flax's ``nn.Dropout`` for the feed-forward and
   residual dropouts) instead of the hashed keep mask recomputed in the backward pass: what the hashed one buys.
 * ``no_attn_dropout``: ``new`` without dropout on the attention probabilities (so cuDNN flash attention runs in
   training too): what that would buy; it changes LeRobot's training recipe, so it is not the default.
 * ``xla_attention``: ``new`` with the attention-probability dropout as a stored RngBitGenerator mask on
   ``attention.reference_attention``, differentiated by JAX (stored probabilities and masks), instead of
-  :func:`jaxact.models.attention.attention`'s hashed mask and recomputing backward pass: what that buys.
+  :func:`jaxact.models.kernels.attention.attention`'s hashed mask and recomputing backward pass: what that buys.
 * ``direct_stem``: ``new`` with the 7x7 stem conv run directly on the 3-channel input
-  (``resnet.STEM_SPACE_TO_DEPTH = False``) instead of over the space-to-depth input: what that buys.
+  (``KernelConfig(stem_conv="direct")``) instead of over the space-to-depth input: what that buys.
+
+The kernel variants are fields of the model config (``ACTConfig.kernels``), the rest resolved for one device as
+the pipeline resolves them; each line says which kernels ran (``kernels``).
 * ``parts``: backbone only (ResNet-18 forward + backward over the 2B camera images, bf16) and the optimizer
   only (clip + AdamW update over the fp32 params).
 
@@ -54,6 +54,7 @@ step compiles in ~60 s on an H100).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -67,9 +68,11 @@ REPO = Path(__file__).resolve().parents[1]
 CAMERA_KEYS = ("observation.images.top", "observation.images.wrist")
 TINY = dict(dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_vae_encoder_layers=2,
             chunk_size=10, n_action_steps=10)
-PARTS = ("new", "unfused_attention", "baseline", "jax_maxpool", "pad_maxpool", "optax_norm", "flat_adam",
-         "flat_params", "flax_dropout", "separate_stem_pool", "param_norm_metric", "no_attn_dropout",
-         "xla_attention", "direct_stem", "parts")
+PARTS = ("new", "unfused_attention", "baseline", "optax_norm", "flat_adam", "flat_params", "flax_dropout",
+         "separate_stem_pool", "param_norm_metric", "no_attn_dropout", "xla_attention", "direct_stem", "parts")
+# The parts that differ from ``new`` in the model's kernels only (ACTConfig.kernels fields).
+KERNEL_PARTS = {"unfused_attention": {"dropout_attention": "xla"}, "flax_dropout": {"dropout": "flax"},
+                "separate_stem_pool": {"stem_pool": "separate"}, "direct_stem": {"stem_conv": "direct"}}
 
 
 def _import_jaxact(root: Path):
@@ -83,13 +86,17 @@ def _import_jaxact(root: Path):
     return act, resnet, train
 
 
-def _setup(args, root: Path):
+def _setup(args, root: Path, kernels=None):
     import jax
 
     act, resnet, train = _import_jaxact(root)
     extra = TINY if args.tiny else {}
+    if hasattr(act, "resolve_kernels"):  # the baseline code (--baseline-root) predates kernel configs
+        extra = {**extra, "kernels": dict(kernels or {})}
     config = act.ACTConfig(state_dim=6, action_dim=6, image_keys=CAMERA_KEYS,
                            image_shapes=(args.image_size, args.image_size), compute_dtype=args.dtype, **extra)
+    if hasattr(act, "resolve_kernels"):
+        config = act.resolve_kernels(config, devices=jax.local_devices()[:1])
     dataset_stats = {"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
                      "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}
     # The baseline code (--baseline-root) predates the model interface (act.init / act.loss).
@@ -193,27 +200,6 @@ def _trace_summary(run_steps, steps: int, trace_dir: str, dump_dir: str | None =
     return summary
 
 
-def _pad_sum_max_pool_bwd(resnet):
-    """The max-pool backward before the parity gather: each of the 9 window elements' gradients through a pad."""
-    import jax
-    import jax.numpy as jnp
-
-    def backward(residuals, g):
-        x, y = residuals
-        first = resnet._first_max_index(x, y)
-        hp, wp = x.shape[1] + 2, x.shape[2] + 2  # the padded input
-        _, ho, wo, _ = y.shape
-        grad = jnp.zeros((x.shape[0], hp, wp, x.shape[3]), g.dtype)
-        for index in range(9):
-            di, dj = divmod(index, 3)
-            picked = jnp.where(first == index, g, jnp.zeros((), g.dtype))
-            grad = grad + jax.lax.pad(picked, jnp.zeros((), g.dtype), (
-                (0, 0, 0), (di, hp - di - 2 * (ho - 1) - 1, 1), (dj, wp - dj - 2 * (wo - 1) - 1, 1), (0, 0, 0)))
-        return (grad[:, 1:-1, 1:-1, :],)
-
-    return backward
-
-
 def _model(act, train, config, norm_stats):
     """(variables, loss_fn) of ACT: the model interface, or the older code's init_act / act_loss_fn."""
     import functools
@@ -231,30 +217,15 @@ def _model(act, train, config, norm_stats):
 
 def run_train_step(args, part: str) -> dict:
     root = Path(args.baseline_root) if part == "baseline" else REPO
-    jax, act, resnet, train, config, norm_stats, host_batch = _setup(args, root)
-    if part == "jax_maxpool":
-        import flax.linen as nn
-
-        resnet.max_pool_3x3_s2 = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-    if part == "direct_stem":
-        resnet.STEM_SPACE_TO_DEPTH = False
-    if part == "unfused_attention":
-        act.FUSED_ATTENTION = False
-    if part == "pad_maxpool":
-        resnet.max_pool_3x3_s2.defvjp(resnet._max_pool_fwd, _pad_sum_max_pool_bwd(resnet))
+    jax, act, resnet, train, config, norm_stats, host_batch = _setup(args, root, KERNEL_PARTS.get(part))
     if part == "optax_norm":
         import optax
 
         train.global_norm = optax.global_norm
-    if part == "flat_adam":
-        import optax
-
-        adam_like = train._adam_like
-        train._adam_like = lambda config, lr: optax.flatten(adam_like(config, lr))
     if part == "xla_attention":
         import jax.numpy as jnp
 
-        from jaxact.models import attention
+        from jaxact.models.kernels import attention
 
         def stored_mask_attention(q, k, v, key_mask, seed, rate):
             key = jax.random.wrap_key_data(jnp.concatenate([seed, seed]), impl="rbg")
@@ -262,10 +233,6 @@ def run_train_step(args, part: str) -> dict:
             return attention.reference_attention(q, k, v, key_mask, keep, rate)
 
         attention.attention = stored_mask_attention
-    if part == "flax_dropout":
-        act.HASHED_DROPOUT = False
-    if part == "separate_stem_pool":
-        resnet.FUSED_STEM_POOL = False
     if part == "no_attn_dropout":
         class NoProbabilityDropout(act.MultiheadAttention):
             def __post_init__(self):
@@ -279,6 +246,8 @@ def run_train_step(args, part: str) -> dict:
         params, loss_fn = flat_parameters(train, params, loss_fn)
     train_config = train.TrainConfig.act_study(compute_dtype=args.dtype, batch_size=args.batch)
     optimizer = train.make_optimizer(train_config)
+    if part == "flat_adam":  # the preset's clip, then one AdamW over the params flattened into one vector
+        optimizer = flat_adamw(train, train_config)
     step = train.make_train_step(loss_fn, optimizer,
                                  mesh=train.make_mesh(data_parallel=False), compute_dtype=args.dtype)
     if part == "param_norm_metric":  # the library's step, then the new params' norm, in one program
@@ -306,7 +275,8 @@ def run_train_step(args, part: str) -> dict:
         return new_state, metrics
 
     ms, (state, metrics) = _time(one, (state, None), args, batch)
-    result = {"part": part, "fused_attention_probes": dict(act.FUSED_ATTENTION_PROBES), "train_step_ms": ms, "train_steps_per_s": 1e3 / ms, "compile_s": compile_s,
+    kernels = dataclasses.asdict(config.kernels) if hasattr(config, "kernels") else None
+    result = {"part": part, "kernels": kernels, "train_step_ms": ms, "train_steps_per_s": 1e3 / ms, "compile_s": compile_s,
               "loss": float(metrics["loss"]), "peak_memory_bytes": _peak_memory(jax)}
     if part == "new" and not args.no_trace:
         holder = {"state": state}
@@ -323,6 +293,19 @@ def run_train_step(args, part: str) -> dict:
         except Exception as err:  # the timing above stands; say why the trace is missing
             result["trace_error"] = f"{type(err).__name__}: {err}"[:500]
     return result
+
+
+def flat_adamw(train, config):
+    """The library's optimizer preset with its AdamW wrapped in ``optax.flatten`` (moments as one flat vector):
+    the same clip (first in the chain, taking the step's grad norm) and the same AdamW constants."""
+    import optax
+
+    if config.backbone_lr != config.lr or config.optimizer != "adamw":
+        raise SystemExit("flat_adam: built for the ACT preset (one learning rate, AdamW)")
+    b1, b2 = config.betas
+    adamw = optax.adamw(config.lr, b1=b1, b2=b2, eps=config.adam_eps, weight_decay=config.weight_decay)
+    return optax.chain(train.clip_by_global_norm_torch(config.grad_clip_norm, first_in_chain=True),
+                       optax.flatten(adamw))
 
 
 def flat_parameters(train, params, loss_fn):

@@ -60,7 +60,8 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from jaxact.models import act, attention
+    from jaxact.models.kernels import attention
+    from jaxact.models.kernels.config import pallas_attention_matches
 
     interpret = args.tiny or jax.default_backend() != "gpu"
     shapes = (("tiny", 24, 20, True),) if args.tiny else [s for s in ACT_SHAPES if not args.shapes or s[0] in args.shapes]
@@ -77,10 +78,10 @@ def main(argv=None) -> int:
         key_mask = jnp.asarray(np.arange(key_len)[None, :] < rng.integers(key_len // 2, key_len + 1,
                                                                            (args.batch, 1))) if masked else None
         cotangent = jnp.asarray(rng.normal(size=q_shape), dtype)
-        probe = act._fused_attention_matches(dtype.name, q_shape, k_shape, masked, 0.1, interpret=interpret)
+        matches, detail = pallas_attention_matches(dtype.name, q_shape, k_shape, masked, 0.1, interpret=interpret)
         line = {"benchmark": "attention", "shape": name, "q": list(q_shape), "k": list(k_shape), "masked": masked,
                 "dtype": dtype.name, "layers_per_step": args.layers, "device": jax.devices()[0].device_kind,
-                "jax": jax.__version__, "fused_probe": probe, "probes": dict(act.FUSED_ATTENTION_PROBES)}
+                "jax": jax.__version__, "fused_probe": matches, "fused_probe_detail": detail}
         grads = {}
         paths = [("unfused", attention.attention)] + [
             ("fused" if i == 0 else f"fused_{bq}x{bk}x{w}x{st}",

@@ -22,6 +22,7 @@ import json
 import jax
 import numpy as np
 
+from jaxact.models import act
 from jaxact.models.train import create_train_state
 from train_step import benchmark_config, benchmark_train_step, benchmark_variables, make_batch
 
@@ -64,6 +65,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     image_size = tuple(args.image_size)
     config, norm_stats = benchmark_config(image_size, args.tiny, args.dtype)
+    config = act.resolve_kernels(config)
     step, optimizer = benchmark_train_step(config, norm_stats, args.dtype, args.batch, num_devices=1)
     state = jax.eval_shape(lambda: create_train_state(benchmark_variables(config, norm_stats), optimizer, seed=0))
     batch = make_batch(np.random.default_rng(0), config, args.batch, image_size)

@@ -4,10 +4,10 @@ jitted chunk with the observation already on the device (no host -> device copy,
     python benchmarks/predict_latency.py            # default ACT (bf16 compute), two 480x640 cameras, on the GPU
     python benchmarks/predict_latency.py --tiny     # CPU smoke check
 
-Variants: ``default`` (the library's choice; at batch 1 the XLA path, ``act.CUDNN_ATTENTION_MIN_BATCH``),
-``cudnn`` (cuDNN attention wherever its probe accepts the shape) and ``xla`` (never cuDNN). Prints one JSON line
-per variant, then a summary line. Each variant is a fresh ``Policy`` (a fresh jit), so the switch retraces. ``cudnn_decisions`` lists what the model's trace asked and the
-probe answered, per (q shape, k shape, masked): so a timing says which path ran.
+Variants, each a ``KernelConfig`` of the policy: ``default`` (the library's choice: "auto", resolved for this
+device; at batch 1 the XLA path, ``cudnn_min_batch=2``), ``cudnn`` (``attention="cudnn", cudnn_min_batch=1``)
+and ``xla`` (``attention="xla"``). Prints one JSON line per variant, with the kernels its policy runs, then a
+summary line. Each variant is a fresh ``Policy`` (a fresh jit).
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ def main(argv=None) -> int:
     import jax
 
     from jaxact.models import act, registry
+    from jaxact.models.kernels import KernelConfig, KernelConfigError
 
     image_size = (48, 64) if args.tiny else (480, 640)
     config, norm_stats = benchmark_config(image_size, args.tiny)
@@ -43,28 +44,21 @@ def main(argv=None) -> int:
     obs = {k: v for k, v in make_batch(np.random.default_rng(1), config, 1, image_size).items()
            if k.startswith("observation.")}
 
-    decisions: dict[str, bool] = {}
-    use_cudnn = act._use_cudnn_attention
-
-    def recording(q, k, key_mask):
-        answer = use_cudnn(q, k, key_mask)
-        decisions[f"q{list(q.shape)} k{list(k.shape)} masked={key_mask is not None}"] = bool(answer)
-        return answer
-
     device = jax.local_devices()[0]
     results = {}
-    default_min_batch = act.CUDNN_ATTENTION_MIN_BATCH
-    for variant in ("default", "cudnn", "xla"):
-        act.CUDNN_ATTENTION_MIN_BATCH = 1 if variant == "cudnn" else default_min_batch
-        act._use_cudnn_attention = (lambda q, k, key_mask: False) if variant == "xla" else recording
-        decisions.clear()
-        policy = registry.build_policy("act", config, variables, norm_stats)
+    variants = {"default": KernelConfig(), "cudnn": KernelConfig(attention="cudnn", cudnn_min_batch=1),
+                "xla": KernelConfig(attention="xla")}
+    for variant, kernels in variants.items():
+        try:  # the policy resolves "auto" for this device; an explicit cuDNN it cannot run falls back to XLA
+            policy = registry.build_policy("act", dataclasses.replace(config, kernels=kernels), variables, norm_stats)
+        except KernelConfigError as err:
+            print(json.dumps({"benchmark": "predict_latency", "variant": variant, "skipped": str(err)}), flush=True)
+            continue
         results[variant] = predict_latencies(policy, obs, args.calls)
         line = {"benchmark": "predict_latency", "variant": variant, "dtype": args.dtype, **results[variant],
-                "cudnn_decisions": dict(decisions) if variant != "xla" else "forced off",
+                "kernels": dataclasses.asdict(policy.model_config.kernels),
                 "device": device.device_kind, "jax": jax.__version__, "tiny": args.tiny}
         print(json.dumps(line), flush=True)
-    act._use_cudnn_attention, act.CUDNN_ATTENTION_MIN_BATCH = use_cudnn, default_min_batch
     print(json.dumps({"benchmark": "predict_latency_summary", "device": device.device_kind,
                       **{f"{variant}_p50_ms": results[variant]["host_in_out"]["p50_ms"] for variant in results},
                       "host_work_and_copies_ms": results["default"]["host_in_out"]["p50_ms"]

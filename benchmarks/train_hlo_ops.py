@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     import jax
     import optax
 
-    from jaxact.models import train
+    from jaxact.models import act, train
     from jaxact.models.train import create_train_state
 
     global_norm, adam_like = train.global_norm, train._adam_like
@@ -83,6 +83,7 @@ def main(argv=None) -> int:
         train._adam_like = ((lambda config, lr: optax.flatten(adam_like(config, lr))) if variant == "flat_adam"
                             else adam_like)
         config, norm_stats = benchmark_config(tuple(args.image_size), args.tiny, args.dtype)
+        config = act.resolve_kernels(config)
         variables = benchmark_variables(config, norm_stats)
         step, optimizer = benchmark_train_step(config, norm_stats, args.dtype, 2, 1)
         state = step.place_state(create_train_state(variables, optimizer, seed=0))

@@ -93,12 +93,14 @@ def peak_memory_bytes(device) -> int | None:
     return int(stats.get("peak_bytes_in_use", stats.get("bytes_in_use", 0))) or None
 
 
-def benchmark_config(image_size: tuple[int, int], tiny: bool, dtype: str = "float32"):
-    """The benchmarked ACT (LeRobot defaults, or TINY_OVERRIDES; two cameras of ``image_size``) and its norm stats."""
+def benchmark_config(image_size: tuple[int, int], tiny: bool, dtype: str = "float32", kernels=None):
+    """The benchmarked ACT (LeRobot defaults, or TINY_OVERRIDES; two cameras of ``image_size``; ``kernels``: fields
+    of its KernelConfig, the rest "auto": resolve them with ``act.resolve_kernels`` for the devices that run it, as
+    the pipeline does) and its norm stats."""
     from jaxact.models import act
 
     config = act.ACTConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, image_keys=CAMERA_KEYS,
-                           image_shapes=(image_size, image_size), compute_dtype=dtype,
+                           image_shapes=(image_size, image_size), compute_dtype=dtype, kernels=dict(kernels or {}),
                            **(TINY_OVERRIDES if tiny else {}))
     norm_stats = act.dataset_norm_stats({"observation.state": {"mean": np.zeros(6), "std": np.full(6, 30.0)},
                                      "action": {"mean": np.zeros(6), "std": np.full(6, 30.0)}}, config)
@@ -139,7 +141,7 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -
     from jaxact.models.train import create_train_state
 
     devices = jax.local_devices()[:num_devices]
-    cfg = dataclasses.replace(config, compute_dtype=dtype)
+    cfg = act.resolve_kernels(dataclasses.replace(config, compute_dtype=dtype), devices=devices)
     variables = benchmark_variables(cfg, norm_stats)
     step, optimizer = benchmark_train_step(cfg, norm_stats, dtype, args.batch * num_devices, num_devices)
     state = step.place_state(create_train_state(variables, optimizer, seed=0))
@@ -164,6 +166,7 @@ def bench_jaxact(args, config, dtype: str, norm_stats: dict, num_devices: int) -
         "train_step_ms": 1e3 * elapsed / args.steps,
         "compile_s": compile_s,
         "loss": float(metrics["loss"]),
+        "kernels": dataclasses.asdict(cfg.kernels),
         "flops_per_step": flops,
         "peak_memory_bytes": peak_memory_bytes(devices[0]),
     }
@@ -318,9 +321,10 @@ def main(argv=None) -> int:
     parser.add_argument("--in-process", action="store_true",
                         help="run the jaxact dtypes in this process (their peak memory then accumulates)")
     parser.add_argument("--stem", choices=("space_to_depth", "direct"),
-                        help="how ResNet-18's 7x7/2 stem conv runs (default: the library's, resnet.STEM_SPACE_TO_DEPTH)")
+                        help="how ResNet-18's 7x7/2 stem conv runs (default: the library's, KernelConfig.stem_conv)")
     parser.add_argument("--unfused-attention", action="store_true",
-                        help="train with the unfused attention (act.FUSED_ATTENTION = False): the A/B of the fused one")
+                        help="train with the XLA attention (KernelConfig(dropout_attention='xla')): the A/B of the "
+                             "fused one")
     parser.add_argument("--child-dtype", help=argparse.SUPPRESS)  # one jaxact dtype in a fresh process
     parser.add_argument("--child-devices", type=int, help=argparse.SUPPRESS)  # ... on this many devices
     raw_argv = list(sys.argv[1:] if argv is None else argv)
@@ -419,18 +423,17 @@ def bench_jaxact_child(args, dtype: str, num_devices: int) -> dict:
         return {"skipped": f"{num_devices} devices asked, {jax.local_device_count()} local "
                            f"{jax.local_devices()[0].device_kind} device(s)"}
 
-    from jaxact.models import act, resnet
+    from jaxact.models import act
 
+    args.kernels = {}
     if args.stem:
-        resnet.STEM_SPACE_TO_DEPTH = args.stem == "space_to_depth"
+        args.kernels["stem_conv"] = args.stem
     if args.unfused_attention:
-        act.FUSED_ATTENTION = False
-    config, norm_stats = benchmark_config(args.image_size, args.tiny)
+        args.kernels["dropout_attention"] = "xla"
+    config, norm_stats = benchmark_config(args.image_size, args.tiny, kernels=args.kernels)
     device = jax.local_devices()[0]
     result = bench_jaxact(args, config, dtype, norm_stats, num_devices)
-    result.update(fused_attention_probes=dict(act.FUSED_ATTENTION_PROBES),
-                  stem="space_to_depth" if resnet.STEM_SPACE_TO_DEPTH else "direct",
-                  local_devices=jax.local_device_count(), device=device.device_kind, platform=device.platform, jax=jax.__version__, config={
+    result.update(local_devices=jax.local_device_count(), device=device.device_kind, platform=device.platform, jax=jax.__version__, config={
         "dim_model": config.dim_model, "chunk_size": config.chunk_size, "cameras": len(config.image_keys),
         "image_size": list(args.image_size), "batch_per_device": args.batch, "params": act.count_params(config)})
     return result

@@ -21,7 +21,6 @@ and written by :mod:`jaxact.models.lerobot_io`, above this module.
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import functools
 import math
@@ -34,7 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, IMAGENET_MEAN, IMAGENET_STD, OBS_STATE
-from jaxact.models import attention
+from jaxact.models.kernels import KernelConfig, attention_kernel, dropout_attention_kernel, resolve
+from jaxact.models.kernels import attention
 from jaxact.models.normalize import normalize, stats_of, unit_float_image, unnormalize
 from jaxact.models.policy import Execution, dataclass_from_dict
 from jaxact.models.resnet import CONSTANTS, ResNet18
@@ -52,6 +52,7 @@ __all__ = [
     "dataset_norm_stats",
     "execution",
     "config_for_dataset",
+    "resolve_kernels",
     "act_apply",
     "normalize_inputs",
     "sine_table_1d",
@@ -80,7 +81,9 @@ class ACTConfig:
 
     jaxact-only fields (not in LeRobot's config.json): ``l1_reduction`` ("valid": 0.6's mean over valid
     elements; "mean": <= 0.5's mean over all elements, padded ones included), ``compute_dtype`` ("float32" or
-    "bfloat16": mixed precision with float32 parameters).
+    "bfloat16": mixed precision with float32 parameters), ``kernels`` (which kernels run:
+    :class:`jaxact.models.kernels.KernelConfig`, a dict in JSON; :func:`resolve_kernels` turns its "auto" choices
+    into concrete ones).
     """
 
     # features
@@ -117,8 +120,10 @@ class ACTConfig:
     # jaxact
     l1_reduction: str = "valid"
     compute_dtype: str = "float32"
+    kernels: KernelConfig = KernelConfig()
 
     def __post_init__(self):
+        object.__setattr__(self, "kernels", KernelConfig.coerce(self.kernels, "ACTConfig"))
         object.__setattr__(self, "image_keys", tuple(self.image_keys))
         object.__setattr__(self, "image_shapes", tuple(tuple(int(v) for v in s) for s in self.image_shapes))
         object.__setattr__(self, "normalization_mapping", tuple(tuple(p) for p in self.normalization_mapping))
@@ -287,123 +292,6 @@ def _layer_norm(name: str, dtype) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=LAYER_NORM_EPS, use_fast_variance=False, dtype=dtype, name=name)
 
 
-def _gpu_16bit(x) -> bool:
-    """A GPU backend and bf16 / fp16 ``x``: where the fused attention paths apply at all."""
-    return jax.default_backend() == "gpu" and jnp.dtype(x.dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
-
-
-# Batches below this keep the XLA path in inference: at batch 1 it was faster (H100, 2026-12-13, same run,
-# benchmarks/predict_latency.py: predict_chunk p50 2.50 ms XLA vs 2.85 ms cuDNN); large batches (batched sim
-# evaluation) would otherwise materialise (B, H, L, L) scores.
-CUDNN_ATTENTION_MIN_BATCH = 2
-
-
-def _use_cudnn_attention(q, k, key_mask) -> bool:
-    """cuDNN flash attention applies to these (B, L, H, hd) q / k: a GPU backend, 16-bit compute, a batch of at
-    least ``CUDNN_ATTENTION_MIN_BATCH``, hd a multiple of 8 up to 128, and cuDNN compiles and runs this shape
-    (probed once per shape).
-
-    float32 (the LeRobot parity mode) and CPU keep the explicit softmax(q k^T) v path.
-    """
-    head_dim = q.shape[-1]
-    return (_gpu_16bit(q) and q.shape[0] >= CUDNN_ATTENTION_MIN_BATCH and head_dim % 8 == 0 and head_dim <= 128
-            and _cudnn_attention_runs(jnp.dtype(q.dtype).name, tuple(q.shape), tuple(k.shape), key_mask is not None))
-
-
-def _probe_outside_trace(probe) -> bool:
-    """Run ``probe() -> bool`` (compiles and runs small programs) on its own thread: a probe asked while a model
-    is being traced then runs outside that trace (JAX's trace state is per thread). Any exception means False."""
-    try:
-        with concurrent.futures.ThreadPoolExecutor(1) as pool:
-            return bool(pool.submit(probe).result())
-    except Exception:  # noqa: BLE001 - any refusal means: use the XLA path
-        return False
-
-
-@functools.lru_cache(maxsize=None)
-def _cudnn_attention_runs(dtype_name: str, q_shape: tuple, k_shape: tuple, masked: bool,
-                          implementation: str = "cudnn") -> bool:
-    """Compile and run ``jax.nn.dot_product_attention`` once on ones of these shapes: some cuDNN / driver / card /
-    shape combinations are refused at trace time, others only at compile time; either means the XLA path.
-    ``implementation`` is there for the CPU test of this mechanism."""
-
-    def probe() -> bool:
-        dtype = jnp.dtype(dtype_name)
-        q, k = np.ones(q_shape, dtype), np.ones(k_shape, dtype)
-        mask = np.ones((k_shape[0], 1, 1, k_shape[1]), bool) if masked else None
-        out = jax.jit(lambda q, k: jax.nn.dot_product_attention(
-            q, k, k, mask=mask, implementation=implementation))(q, k)
-        return bool(np.isfinite(np.asarray(out, np.float32)).all())
-
-    return _probe_outside_trace(probe)
-
-
-# Training attention with probability dropout runs as fused Pallas kernels (attention.flash_attention) on a GPU
-# in 16-bit compute when they compile and agree with the unfused path on this shape; False keeps the unfused one.
-FUSED_ATTENTION = True
-# Shorter query sequences keep the unfused path: fused forward + backward was 2.18x faster at ACT's encoder
-# self-attention (602 x 602) but 1.5-7 % slower at the 100- and 102-query shapes of the decoder and the VAE
-# encoder (H100, 2026-12-13, benchmarks/attention.py, same run).
-FUSED_ATTENTION_MIN_QUERIES = 256
-
-
-def _use_fused_attention(q, k, key_mask, rate: float) -> bool:
-    """Fused training attention applies: allowed here (not a step sharded over several devices), GPU backend,
-    16-bit q, at least ``FUSED_ATTENTION_MIN_QUERIES`` queries, head dim a power of two in [16, 128], and the
-    kernels compile and match :func:`attention.attention` on this shape (probed once per shape)."""
-    head_dim = q.shape[-1]
-    return (FUSED_ATTENTION and attention.fused_kernels_allowed() and _gpu_16bit(q)
-            and q.shape[1] >= FUSED_ATTENTION_MIN_QUERIES
-            and 16 <= head_dim <= 128 and head_dim & (head_dim - 1) == 0
-            and _fused_attention_matches(jnp.dtype(q.dtype).name, tuple(q.shape), tuple(k.shape),
-                                         key_mask is not None, float(rate)))
-
-
-@functools.lru_cache(maxsize=None)
-def _fused_attention_matches(dtype_name: str, q_shape: tuple, k_shape: tuple, masked: bool, rate: float,
-                             interpret: bool = False) -> bool:
-    """Compile the fused attention's forward and backward once on random inputs of these shapes and compare
-    output and gradients with the unfused :func:`attention.attention` (same keep mask): any refusal by the
-    compiler, or a mismatch beyond 16-bit rounding, means the unfused path. ``interpret`` is for the CPU test."""
-
-    def probe() -> bool:
-        dtype = jnp.dtype(dtype_name)
-        rng = np.random.default_rng(0)
-        q = jnp.asarray(rng.normal(size=q_shape) / math.sqrt(q_shape[-1]), dtype)
-        k, v = (jnp.asarray(rng.normal(size=k_shape), dtype) for _ in range(2))
-        key_mask = jnp.asarray((rng.random(k_shape[:2]) > 0.2) | (np.arange(k_shape[1]) == 0)) if masked else None
-        seed = jnp.array([12345, 678], jnp.uint32)
-        cotangent = jnp.asarray(rng.normal(size=q_shape), jnp.float32)
-
-        def loss_and_grads(fn):
-            loss = lambda q, k, v: jnp.sum(fn(q, k, v, key_mask, seed, rate).astype(jnp.float32) * cotangent)
-            return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))(q, k, v)
-
-        fused = loss_and_grads(functools.partial(attention.flash_attention, interpret=interpret))
-        unfused = loss_and_grads(attention.attention)
-        for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(unfused)):
-            a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
-            if not np.isfinite(a).all() or np.abs(a - b).max() > 0.05 * (np.abs(b).max() + 1e-6):
-                return False
-        return True
-
-    key = f"{dtype_name} q{list(q_shape)} k{list(k_shape)} masked={masked} rate={rate}"
-
-    def recorded() -> bool:  # the outcome, or the compiler's refusal, for FUSED_ATTENTION_PROBES
-        try:
-            FUSED_ATTENTION_PROBES[key] = "matches" if probe() else "mismatch"
-        except Exception as err:  # noqa: BLE001 - any refusal means: use the unfused path
-            FUSED_ATTENTION_PROBES[key] = f"{type(err).__name__}: {err}"[:300]
-        return FUSED_ATTENTION_PROBES[key] == "matches"
-
-    return _probe_outside_trace(recorded)
-
-
-# What each fused-attention probe found, by shape: "matches", "mismatch" or the compiler's refusal (benchmarks
-# print it, so a timing says which path ran).
-FUSED_ATTENTION_PROBES: dict[str, str] = {}
-
-
 class MultiheadAttention(nn.Module):
     """torch ``nn.MultiheadAttention`` (batch-first here): separate q/k/v inputs, softmax(q k^T / sqrt(d)) v.
 
@@ -417,6 +305,7 @@ class MultiheadAttention(nn.Module):
     dropout: float = 0.0
     xavier_out: bool = True
     dtype: Any = jnp.float32
+    kernels: KernelConfig = KernelConfig()
 
     @nn.compact
     def __call__(self, query, key, value, key_mask=None, deterministic: bool = True):
@@ -434,16 +323,14 @@ class MultiheadAttention(nn.Module):
         q = q * jnp.asarray(1.0 / math.sqrt(head_dim), q.dtype)
         if self.dropout > 0.0 and not deterministic:
             # Training: dropout on the probabilities with a hashed keep mask and a recomputing backward pass
-            # (jaxact.models.attention): no stored probabilities or masks, no separate random tensor.
+            # (jaxact.models.kernels.attention): no stored probabilities or masks, no separate random tensor.
             seed = jax.random.bits(self.make_rng("dropout"), (2,), jnp.uint32)
-            if _use_fused_attention(q, k, key_mask, self.dropout):
+            if dropout_attention_kernel(self.kernels, q, k) == "pallas":
                 out = attention.flash_attention(q, k, v, key_mask, seed, self.dropout)  # Pallas, fused
             else:
                 out = attention.attention(q, k, v, key_mask, seed, self.dropout)
-        elif _use_cudnn_attention(q, k, key_mask):
-            # cuDNN's fused (flash) attention, softmax statistics in float32.
-            mask = None if key_mask is None else key_mask[:, None, None, :]
-            out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
+        elif attention_kernel(self.kernels, q, k) == "cudnn":
+            out = attention.cudnn_attention(q, k, v, key_mask)  # softmax statistics in float32
         else:
             out = attention.reference_attention(q, k, v, key_mask)
         # (H, hd, D) kernel holding a torch (D, D) out_proj weight: xavier, or torch's Linear default U(+-1/sqrt(D)).
@@ -454,13 +341,6 @@ class MultiheadAttention(nn.Module):
 
 def _activation(name: str, x):
     return nn.relu(x) if name == "relu" else nn.gelu(x, approximate=False)  # torch's F.gelu is the exact erf form
-
-
-# The feed-forward and residual dropouts use attention's hashed keep mask (attention.hashed_dropout: recomputed in
-# the backward pass, nothing stored, no threefry draw) instead of flax's nn.Dropout: on an H100 (docs/benchmarks.md,
-# run 11) 0.52 ms a step faster and 150 MB less. Same rate, another draw than flax's. False: flax's nn.Dropout.
-# Read at trace time: set it before the first train step is compiled.
-HASHED_DROPOUT = True
 
 
 class _HashedDropout(nn.Module):
@@ -481,9 +361,10 @@ class _HashedDropout(nn.Module):
         return attention.hashed_dropout(x, seed, self.rate)
 
 
-def _dropout(rate: float, name: str | None = None) -> nn.Module:
-    """The dropout layer of ACT's feed-forward and residual paths: flax's, or the hashed one (HASHED_DROPOUT)."""
-    return _HashedDropout(rate, name=name) if HASHED_DROPOUT else nn.Dropout(rate, name=name)
+def _dropout(kernels: KernelConfig, rate: float, name: str | None = None) -> nn.Module:
+    """The dropout layer of ACT's feed-forward and residual paths: the hashed one (``kernels.dropout="hashed"``:
+    recomputed in the backward pass, nothing stored, no threefry draw) or flax's ``nn.Dropout``."""
+    return _HashedDropout(rate, name=name) if kernels.dropout == "hashed" else nn.Dropout(rate, name=name)
 
 
 class FeedForward(nn.Module):
@@ -498,7 +379,7 @@ class FeedForward(nn.Module):
         dtype = c.dtype
         hidden = _dense(c.dim_feedforward, c.dim_model, "linear1", dtype, self.xavier)(x)
         hidden = _activation(c.feedforward_activation, hidden)
-        hidden = _dropout(c.dropout)(hidden, deterministic=deterministic)
+        hidden = _dropout(c.kernels, c.dropout)(hidden, deterministic=deterministic)
         return _dense(c.dim_model, c.dim_feedforward, "linear2", dtype, self.xavier)(hidden)
 
 
@@ -511,9 +392,9 @@ class EncoderLayer(nn.Module):
     @nn.compact
     def __call__(self, x, pos, key_mask=None, deterministic: bool = True):
         c = self.config
-        drop = lambda name: _dropout(c.dropout, name)
+        drop = lambda name: _dropout(c.kernels, c.dropout, name)
         attn = MultiheadAttention(c.dim_model, c.n_heads, c.dropout, xavier_out=self.xavier, dtype=c.dtype,
-                                  name="self_attn")
+                                  kernels=c.kernels, name="self_attn")
         ffn = FeedForward(c, xavier=self.xavier, name="ffn")
         norm1, norm2 = _layer_norm("norm1", c.dtype), _layer_norm("norm2", c.dtype)
         if c.pre_norm:
@@ -547,9 +428,11 @@ class DecoderLayer(nn.Module):
     @nn.compact
     def __call__(self, x, memory, query_pos, memory_pos, deterministic: bool = True):
         c = self.config
-        drop = lambda name: _dropout(c.dropout, name)
-        self_attn = MultiheadAttention(c.dim_model, c.n_heads, c.dropout, dtype=c.dtype, name="self_attn")
-        cross_attn = MultiheadAttention(c.dim_model, c.n_heads, c.dropout, dtype=c.dtype, name="multihead_attn")
+        drop = lambda name: _dropout(c.kernels, c.dropout, name)
+        self_attn = MultiheadAttention(c.dim_model, c.n_heads, c.dropout, dtype=c.dtype, kernels=c.kernels,
+                                       name="self_attn")
+        cross_attn = MultiheadAttention(c.dim_model, c.n_heads, c.dropout, dtype=c.dtype, kernels=c.kernels,
+                                        name="multihead_attn")
         ffn = FeedForward(c, name="ffn")
         norm1, norm2, norm3 = (_layer_norm(f"norm{i}", c.dtype) for i in (1, 2, 3))
         det = deterministic
@@ -604,7 +487,7 @@ class ACT(nn.Module):
                 CONSTANTS, "vae_encoder_pos_enc", lambda: jnp.asarray(sine_table_1d(c.vae_sequence_length, d))
             )
         if c.image_keys:
-            self.backbone = ResNet18(dtype=dtype)
+            self.backbone = ResNet18(dtype=dtype, kernels=c.kernels)
             self.encoder_img_feat_input_proj = _dense(d, 512, None, dtype)
         self.encoder = Encoder(c, c.n_encoder_layers)
         self.decoder = Decoder(c)
@@ -857,6 +740,18 @@ def chunk(variables, obs: Mapping[str, Any], *, config: ACTConfig) -> jax.Array:
 
 
 Config = ACTConfig
+
+
+def resolve_kernels(config: ACTConfig, *, compute_dtype: str | None = None, devices=None,
+                    strict: bool = True) -> ACTConfig:
+    """``config`` with its "auto" kernels resolved for ``devices`` (a mesh's; default the first local device) and
+    the compute dtype (``compute_dtype``, e.g. the training preset's, or ``config.compute_dtype``; bfloat16 if
+    either is). Outside ``jit``; see :func:`jaxact.models.kernels.resolve`."""
+    dtype = "bfloat16" if "bfloat16" in (compute_dtype, config.compute_dtype) else "float32"
+    kernels, _ = resolve(config.kernels, compute_dtype=dtype, devices=devices,
+                         head_dim=config.dim_model // config.n_heads, num_heads=config.n_heads,
+                         dropout=config.dropout, strict=strict)
+    return dataclasses.replace(config, kernels=kernels)
 
 
 def execution(config: ACTConfig) -> Execution:

@@ -39,12 +39,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, OBS_STATE, camera_name
+from jaxact.models.kernels import KernelConfig
 from jaxact.models.normalize import NORM_STATS, imagenet_normalize, normalize, stats_of, unit_float_image, unnormalize
 from jaxact.models.policy import Execution, PolicyError
 from jaxact.models.resnet import CONSTANTS, ResNet18
 
 __all__ = ["MODEL_TYPE", "Config", "BCConfig", "BC", "TinyEncoder", "BCHead", "init", "apply", "loss", "chunk",
-           "dataset_norm_stats", "execution", "config_for_dataset"]
+           "dataset_norm_stats", "execution", "config_for_dataset", "resolve_kernels"]
 
 MODEL_TYPE = "bc"
 BACKBONES = ("resnet18", "tiny")
@@ -61,6 +62,8 @@ class BCConfig:
     image_size: (height, width) the encoders see; other input sizes are resized bilinearly inside the model.
     chunk_size: K actions predicted per call. n_action_steps: actions executed from each chunk (queue).
     ema_alpha: EMA smoothing of executed actions at inference (None: off).
+    kernels: how the ResNet-18 stems run (``stem_conv``, ``stem_pool``; :class:`jaxact.models.kernels.KernelConfig`;
+        BC runs no attention).
     """
 
     image_keys: tuple[str, ...] = (CAMERA_TOP, CAMERA_WRIST)
@@ -75,8 +78,10 @@ class BCConfig:
     chunk_size: int = 1
     n_action_steps: int = 1
     ema_alpha: float | None = 0.5
+    kernels: KernelConfig = KernelConfig()
 
     def __post_init__(self):
+        object.__setattr__(self, "kernels", KernelConfig.coerce(self.kernels, "BCConfig"))
         object.__setattr__(self, "image_keys", tuple(self.image_keys))
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         object.__setattr__(self, "hidden_dims", tuple(int(v) for v in self.hidden_dims))
@@ -153,7 +158,7 @@ class BC(nn.Module):
         for key in config.image_keys:
             name = f"backbone_{camera_name(key)}"
             if config.backbone == "resnet18":
-                feature_map = ResNet18(dtype=self.dtype, name=name)(images[key])
+                feature_map = ResNet18(dtype=self.dtype, kernels=config.kernels, name=name)(images[key])
                 features.append(feature_map.mean(axis=(1, 2)))  # torchvision's avgpool -> (B, 512)
             else:
                 features.append(TinyEncoder(config.tiny_features, dtype=self.dtype, name=name)(images[key]))
@@ -288,6 +293,13 @@ def dataset_norm_stats(dataset_stats: Mapping[str, Mapping[str, Any]], config: B
             raise PolicyError(f"norm stats for {key!r} have shape {shape}; BCConfig expects ({width},)")
     return {key: {name: np.asarray(value, np.float32) for name, value in dataset_stats[key].items()}
             for key in (OBS_STATE, ACTION)}
+
+
+def resolve_kernels(config: BCConfig, *, compute_dtype: str | None = None, devices=None,
+                    strict: bool = True) -> BCConfig:
+    """``config`` as it is: BC's kernels (the ResNet stems') have no "auto" choice and run on any backend."""
+    del compute_dtype, devices, strict
+    return config
 
 
 def execution(config: BCConfig) -> Execution:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import os
 import shutil
 from collections.abc import Mapping, Sequence
@@ -41,6 +42,7 @@ __all__ = ["POLICY_DIR", "TrainedPolicy", "model_config_for", "init_variables", 
            "load_policy", "policy_from_checkpoint"]
 
 POLICY_DIR = "policy"  # the exported policy inside a run folder
+logger = logging.getLogger("jaxact.models.pipeline")
 
 
 # ----------------------------------------------------------------------------------------- model configs
@@ -97,6 +99,7 @@ class TrainedPolicy:
         return {"run_dir": str(self.run_dir), "policy": str(self.policy_dir), "steps": self.fit.step,
                 "stopped_early": self.fit.stopped_early, "best_step": self.fit.best_step,
                 "best_val_mae": self.fit.best_val_mae, "metrics": str(self.run_dir / "metrics.jsonl"),
+                "kernels": dataclasses.asdict(self.model_config.kernels),
                 "split": {name: episodes.tolist() for name, episodes in self.split.items()}}
 
 
@@ -117,13 +120,14 @@ def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, mode
     ResNet-18 file (nothing is downloaded). cache_dir: memory-map the decoded frames there instead of RAM.
     """
     from jaxact.data import open_dataset
-    from jaxact.models.train import dataset_loaders, fit
+    from jaxact.models.train import dataset_loaders, fit, make_mesh
 
     module = registry.model_module(model_type)
     run_dir = Path(run_dir)
     if train_config is None:
         train_config = registry.train_preset(model_type)()
     config = model_config_for(open_dataset(dataset), model_type, model_overrides, image_size, backbone_weights)
+    config = _training_kernels(module, config, train_config, run_dir, resume, make_mesh(train_config.data_parallel))
     ds, episodes, train_loader, val_loader = dataset_loaders(
         dataset, batch_size=train_config.batch_size, action_horizon=config.chunk_size, image_size=image_size,
         split=tuple(split), seed=split_seed, cache_dir=cache_dir)
@@ -145,6 +149,20 @@ def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, mode
     (run_dir / "split.json").write_text(json.dumps({k: v.tolist() for k, v in episodes.items()}, indent=2) + "\n")
     return TrainedPolicy(policy=policy, policy_dir=policy_dir, run_dir=run_dir, fit=result, split=episodes,
                          model_type=model_type, model_config=config, norm_stats=norm_stats)
+
+
+def _training_kernels(module, config, train_config, run_dir: Path, resume: bool, mesh):
+    """``config`` with its kernels resolved for the training mesh, or, resuming a run, the kernels it trained with
+    (its ``config.json``), so a resumed run compiles the same program."""
+    saved_path = run_dir / "config.json"
+    if resume and saved_path.is_file():
+        saved = json.loads(saved_path.read_text()).get("model_config") or {}
+        if "kernels" in saved:
+            kernels = type(config.kernels).coerce(saved["kernels"], f"{saved_path} model_config")
+            return dataclasses.replace(config, kernels=kernels)
+    config = module.resolve_kernels(config, compute_dtype=train_config.compute_dtype, devices=mesh.devices.flat)
+    logger.info("training %s with kernels %s", module.MODEL_TYPE, dataclasses.asdict(config.kernels))
+    return config
 
 
 def _save_policy(policy: Policy, directory: Path) -> Path:

@@ -126,7 +126,8 @@ class PolicySpec:
 
 
 def dataclass_from_dict(cls, data: Mapping[str, Any], *, source: str = "config"):
-    """Rebuild a (frozen) dataclass from its JSON dict; lists become tuples where the field default is a tuple.
+    """Rebuild a (frozen) dataclass from its JSON dict; lists become tuples where the field default is a tuple, and
+    dicts become dataclasses where the field default is one (a config's ``kernels``).
 
     Unknown keys raise ``PolicyError`` naming the key and ``source`` (e.g. the file); missing keys take defaults.
     """
@@ -144,6 +145,8 @@ def dataclass_from_dict(cls, data: Mapping[str, Any], *, source: str = "config")
             default = field.default_factory()  # type: ignore[misc]
         if isinstance(value, list) and (isinstance(default, tuple) or "tuple" in str(field.type)):
             value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        elif isinstance(value, Mapping) and dataclasses.is_dataclass(default) and not isinstance(default, type):
+            value = dataclass_from_dict(type(default), value, source=f"{source} {name}")
         kwargs[name] = value
     try:
         return cls(**kwargs)

@@ -9,6 +9,11 @@ Every model module provides the same interface (:class:`ModelModule`)::
     chunk = chunk(variables, obs, *, config)                        # (B, T, A) raw units
     execution(config) -> Execution                                  # how its chunks run by default
     config_for_dataset(base, overrides, *, camera_shapes, backbone_weights) -> Config
+    resolve_kernels(config, *, compute_dtype, devices, strict) -> Config   # "auto" kernels -> concrete ones
+
+``Config`` is a frozen dataclass with ``image_keys``, ``state_dim``, ``action_dim``, ``chunk_size`` and
+``kernels`` (:class:`jaxact.models.kernels.KernelConfig`); a ``pretrained_backbone`` field, where a config has
+one, names a local torchvision file :func:`init_variables` reads.
 
 ``variables`` carry the normalisation statistics under ``"norm_stats"``
 (:func:`jaxact.models.normalize.with_norm_stats`). A new model is one file with these names plus one line in
@@ -55,6 +60,9 @@ class ModelModule(Protocol):
 
     def config_for_dataset(self, base: Mapping[str, Any], overrides: Mapping[str, Any], *,
                            camera_shapes: Mapping[str, tuple[int, int]], backbone_weights: Any = None) -> Any: ...
+
+    def resolve_kernels(self, config: Any, *, compute_dtype: str | None = None, devices: Any = None,
+                        strict: bool = True) -> Any: ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,8 +142,10 @@ def build_policy(model_type: str, config, variables: Mapping[str, Any], norm_sta
                  execution: Execution | None = None) -> Policy:
     """A ``Policy`` of a model: ``variables`` (``{"params", "constants"?}``; any ``"norm_stats"`` in them is
     replaced by ``norm_stats``' mean/std), the statistics it normalises with (all of them are kept for saving) and
-    its execution mode (default: the model's)."""
+    its execution mode (default: the model's). The config's "auto" kernels are resolved for this process's first
+    device; a saved choice this backend cannot run falls back to XLA with a warning."""
     module = model_module(model_type)
+    config = module.resolve_kernels(config, strict=False)
     return Policy(ModelChunk(model_type, config), with_norm_stats(variables, norm_stats), policy_spec(config),
                   execution if execution is not None else module.execution(config), model_type=model_type,
                   model_config=config, norm_stats=host_stats(norm_stats))

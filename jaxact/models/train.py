@@ -49,7 +49,6 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxact.features import ACTION, ACTION_IS_PAD, OBS_STATE
-from jaxact.models import attention
 from jaxact.models.normalize import NORM_STATS
 
 __all__ = [
@@ -384,9 +383,7 @@ def make_train_step(
             if dtype != jnp.float32:  # the normalisation statistics stay float32
                 variables = {name: value if name == NORM_STATS else _cast_floating(value, dtype)
                              for name, value in variables.items()}
-            # Fused kernels (custom calls) only where the step runs on one device: XLA cannot split them.
-            with attention.allow_fused_kernels(mesh.devices.size == 1):
-                loss, metrics = loss_fn(variables, batch, step_rng, True)
+            loss, metrics = loss_fn(variables, batch, step_rng, True)
             return jnp.asarray(loss, jnp.float32), metrics
 
         (loss, metrics), grads = jax.value_and_grad(objective, has_aux=True)(state.params)

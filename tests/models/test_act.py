@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from jaxact.features import IMAGENET_MEAN, IMAGENET_STD
-from jaxact.models import act, attention, lerobot_io, registry, resnet, torchvision_io
+from jaxact.models import act, lerobot_io, registry, resnet, torchvision_io
+from jaxact.models.kernels import attention
 from jaxact.models.normalize import NormStatsError, with_norm_stats
 from jaxact.models.policy import Execution, Policy
 from jaxact.models.tensor_files import write_safetensors
@@ -186,28 +187,6 @@ def test_eval_mode_is_deterministic_and_skips_the_vae(tiny):
         act.act_apply(variables["params"], variables["constants"], config, jnp.zeros((1, 6)), (), train=True)
 
 
-def test_hashed_dropout_switch_changes_only_the_training_draws(tiny, monkeypatch):
-    """act.HASHED_DROPOUT (on by default) uses the hashed dropout instead of flax's: training losses stay seedable
-    and differ by seed, the eval loss is the same function."""
-    config, variables, stats, batch, golden = tiny
-    config = dataclasses.replace(config, dropout=0.1)
-
-    def losses():
-        train_loss = jax.jit(lambda r: act.loss(variables, batch, r, config=config,
-                                                latent_noise=golden["train.epsilon"])[0])
-        eval_loss = act.loss(variables, batch, jax.random.key(0), False, config=config)[0]
-        return [float(train_loss(jax.random.key(i))) for i in (0, 0, 1)], float(eval_loss)
-
-    assert act.HASHED_DROPOUT  # the default
-    (hashed_a, hashed_a2, hashed_b), hashed_eval = losses()
-    monkeypatch.setattr(act, "HASHED_DROPOUT", False)
-    (flax_a, flax_a2, flax_b), flax_eval = losses()
-    assert hashed_a == hashed_a2 and hashed_a != hashed_b  # seedable, and the seed matters
-    assert flax_a == flax_a2 and hashed_a != flax_a  # another draw than flax's
-    np.testing.assert_allclose(hashed_eval, flax_eval, rtol=1e-6)
-    np.testing.assert_allclose(hashed_a, flax_a, rtol=0.2)  # same rate: a loss of the same size
-
-
 def test_hashed_dropout_falls_back_to_flax_dropout_past_the_mask_index_limit(monkeypatch):
     # Past 2**32 - 1 elements the hashed mask's uint32 index would wrap: such inputs get flax's nn.Dropout (the same
     # "dropout" rng stream), shown here with the limit lowered to 100 elements.
@@ -276,32 +255,7 @@ def test_policy_from_config_and_its_save_load(tiny, tmp_path):
     assert registry.build_policy("act", ensembling, variables, stats).execution.mode == "ensemble"
     policy.save(tmp_path / "policy")
     loaded = Policy.load(tmp_path / "policy")
-    assert loaded.model_config == config and loaded.spec == policy.spec
+    assert loaded.model_config == policy.model_config and loaded.spec == policy.spec
+    assert policy.model_config == dataclasses.replace(config, kernels=policy.model_config.kernels)
+    assert policy.model_config.kernels.resolved  # "auto" resolved for this device when the policy was built
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(loaded.params), jax.device_get(policy.params))
-
-
-def test_inference_at_batch_one_keeps_the_xla_attention_path(monkeypatch):
-    """cuDNN attention is for batches of at least CUDNN_ATTENTION_MIN_BATCH; a robot's batch-1 predict_chunk
-    keeps the XLA path, measured faster there."""
-    monkeypatch.setattr(act, "_gpu_16bit", lambda x: True)  # as on a GPU in bf16
-    monkeypatch.setattr(act, "_cudnn_attention_runs", lambda *shape: True)
-    one = jnp.zeros((1, 12, 2, 8), jnp.bfloat16)
-    many = jnp.zeros((act.CUDNN_ATTENTION_MIN_BATCH, 12, 2, 8), jnp.bfloat16)
-    assert not act._use_cudnn_attention(one, one, None)
-    assert act._use_cudnn_attention(many, many, None)
-
-
-def test_fused_attention_probe_runs_when_called_inside_a_jit_trace():
-    """MultiheadAttention asks the probe while its caller is being traced; the probe must still compile and run
-    its own inputs then (not stage them into the caller and fail on a tracer), and a refusal means False."""
-    results = {}
-
-    @jax.jit
-    def traced(x):
-        results["xla"] = act._cudnn_attention_runs.__wrapped__("float32", (2, 5, 2, 8), (2, 7, 2, 8), True, "xla")
-        results["refused"] = act._cudnn_attention_runs.__wrapped__("float32", (2, 5, 2, 8), (2, 7, 2, 8), True,
-                                                                  "no-such-implementation")
-        return x + 1
-
-    traced(jnp.zeros(3))
-    assert results == {"xla": True, "refused": False}

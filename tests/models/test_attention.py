@@ -1,4 +1,4 @@
-"""jaxact.models.attention: the memory-light training attention equals plain softmax attention with the same
+"""jaxact.models.kernels.attention: the memory-light training attention equals plain softmax attention with the same
 dropout mask, in value and gradient, and its mask drops each probability with the asked-for rate."""
 
 import jax
@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxact.models.attention import (attention, dropout_keep_mask, flash_attention, hashed_dropout,
-                                     reference_attention)
+from jaxact.models.kernels.attention import (attention, dropout_keep_mask, flash_attention, hashed_dropout,
+                                             reference_attention)
 
 B, Q, K, H, D = 2, 5, 7, 3, 4
 
@@ -117,47 +117,6 @@ def test_fused_attention_needs_a_seed_for_dropout():
     q, k, v, _ = _inputs()
     with pytest.raises(ValueError, match="seed"):
         flash_attention(q, k, v, None, None, 0.1, interpret=True)
-
-
-def test_act_takes_the_fused_path_only_where_it_compiles_and_matches():
-    from jaxact.models import act
-
-    q = jnp.zeros((2, 24, 2, 16), jnp.bfloat16)
-    assert not act._use_fused_attention(q, q, None, 0.1)  # not a GPU backend: the unfused path
-    # The probe itself (interpreted here): compiles both paths on random inputs of the shape and compares.
-    assert act._fused_attention_matches("bfloat16", (2, 24, 2, 16), (2, 20, 2, 16), True, 0.1, interpret=True)
-    key = "bfloat16 q[2, 24, 2, 16] k[2, 20, 2, 16] masked=True rate=0.1"
-    assert act.FUSED_ATTENTION_PROBES[key] == "matches"
-    # Shapes that cannot run (q and k of different head dims): the refusal is recorded and the answer is False,
-    # never an exception.
-    assert not act._fused_attention_matches("bfloat16", (2, 24, 2, 12), (2, 20, 2, 16), False, 0.1, interpret=True)
-    assert act.FUSED_ATTENTION_PROBES["bfloat16 q[2, 24, 2, 12] k[2, 20, 2, 16] masked=False rate=0.1"] != "matches"
-
-
-def test_act_keeps_short_query_sequences_on_the_unfused_path(monkeypatch):
-    """Where the measured fused kernels lose (the decoder's and VAE encoder's ~100 queries), ACT keeps the unfused
-    path even on a GPU whose probe would accept the shape."""
-    from jaxact.models import act
-
-    monkeypatch.setattr(act, "_gpu_16bit", lambda x: True)  # as on a GPU in bf16
-    monkeypatch.setattr(act, "_fused_attention_matches", lambda *shape: True)
-    encoder = jnp.zeros((2, act.FUSED_ATTENTION_MIN_QUERIES, 2, 16), jnp.bfloat16)
-    decoder = jnp.zeros((2, 100, 2, 16), jnp.bfloat16)
-    assert act._use_fused_attention(encoder, encoder, None, 0.1)
-    assert not act._use_fused_attention(decoder, encoder, None, 0.1)
-
-
-def test_a_step_sharded_over_several_devices_turns_the_fused_kernels_off():
-    from jaxact.models.attention import allow_fused_kernels, fused_kernels_allowed
-
-    assert fused_kernels_allowed()
-    with allow_fused_kernels(False):
-        assert not fused_kernels_allowed()
-        from jaxact.models import act
-
-        q = jnp.zeros((2, 24, 2, 16), jnp.bfloat16)
-        assert not act._use_fused_attention(q, q, None, 0.1)
-    assert fused_kernels_allowed()
 
 
 def test_fused_attention_refuses_more_scores_than_the_keep_mask_can_index():

@@ -125,23 +125,3 @@ def test_place_batch_builds_one_global_array_from_each_process_rows():
         np.testing.assert_array_equal(data, host["observation.state"][start:start + 3])
     assert {device for _, device, _ in rows} == {d.id for d in jax.devices()}
     assert step.place_batch(placed)["action"] is placed["action"]  # already global: passed through
-
-
-def test_fused_kernels_are_allowed_in_a_one_device_step_only():
-    """Custom-call kernels (the fused attention) cannot be split by XLA: a step sharded over both devices traces
-    its loss with them turned off, a one-device step with them on."""
-    from jaxact.models import attention
-
-    seen = {}
-    for data_parallel in (False, True):
-        def loss_fn(variables, batch, rng, train, data_parallel=data_parallel):
-            seen[data_parallel] = attention.fused_kernels_allowed()
-            return jax.numpy.sum(variables["params"]["w"] * batch["x"].mean()), {}
-
-        optimizer = make_optimizer(TrainConfig(batch_size=2))
-        step = make_train_step(loss_fn, optimizer, mesh=make_mesh(data_parallel=data_parallel))
-        from jaxact.models.train import create_train_state
-
-        state = step.place_state(create_train_state({"params": {"w": np.ones(3, np.float32)}}, optimizer, 0))
-        step(state, step.place_batch({"x": np.ones((2, 4), np.float32)}))
-    assert seen == {False: True, True: False}

@@ -153,7 +153,8 @@ def test_save_lerobot_round_trip_is_exact(policy06, tmp_path):
         assert json.loads((out / name).read_text()) == json.loads((TINY06 / "pretrained_model" / name).read_text())
     # What was written loads back to the same variables.
     config, variables, stats = lerobot_io.read_lerobot(out)
-    assert config == policy06.model_config
+    # LeRobot's config.json has no jaxact kernel choices; the policy resolved its "auto" ones for this device.
+    assert dataclasses.replace(config, kernels=policy06.model_config.kernels) == policy06.model_config
     jax.tree.map(np.testing.assert_array_equal, jax.device_get(variables), jax.device_get(policy06.params))
     with pytest.raises(lerobot_io.LeRobotCheckpointError, match="refusing to overwrite"):
         lerobot_io.save_lerobot(policy06, out)

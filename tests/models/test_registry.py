@@ -15,12 +15,13 @@ import pytest
 
 from jaxact.features import ACTION, ACTION_IS_PAD, OBS_STATE
 from jaxact.models import normalize, pipeline, registry
+from jaxact.models.kernels import KernelConfig
 from jaxact.models.policy import Execution, Policy, PolicyError
 from jaxact.models.train import TrainConfig
 
 DATASET = Path(__file__).parents[1] / "fixtures" / "datasets" / "lerobot06_v30_av1"  # 3 episodes, 38 frames
 MODELS_DIR = Path(__file__).parents[2] / "jaxact" / "models"
-INTERFACE = ("init", "dataset_norm_stats", "loss", "chunk", "execution", "config_for_dataset")
+INTERFACE = ("init", "dataset_norm_stats", "loss", "chunk", "execution", "config_for_dataset", "resolve_kernels")
 
 
 @pytest.mark.parametrize("model_type", sorted(registry.MODELS))
@@ -34,7 +35,7 @@ def test_every_model_module_provides_the_interface(model_type):
         got = inspect.signature(getattr(module, name)).parameters
         for p in params:  # the protocol's arguments, with the same kinds (positional / keyword-only)
             assert p.name in got and got[p.name].kind == p.kind, (name, p.name)
-    for field in ("image_keys", "state_dim", "action_dim", "chunk_size"):
+    for field in ("image_keys", "state_dim", "action_dim", "chunk_size", "kernels"):
         assert field in {f.name for f in dataclasses.fields(module.Config)}
     assert callable(registry.train_preset(model_type))
 
@@ -62,6 +63,7 @@ class LinearConfig:
     action_dim: int = 6
     image_keys: tuple[str, ...] = ()
     chunk_size: int = 2
+    kernels: KernelConfig = KernelConfig()  # it runs none of them
 
     def __post_init__(self):
         object.__setattr__(self, "image_keys", tuple(self.image_keys))
@@ -108,7 +110,10 @@ def _linear_module() -> types.ModuleType:
         del camera_shapes, backbone_weights
         return LinearConfig(**{**base, "image_keys": (), **overrides})
 
-    for fn in (init, dataset_norm_stats, loss, chunk, execution, config_for_dataset):
+    def resolve_kernels(config, *, compute_dtype=None, devices=None, strict=True):
+        return config
+
+    for fn in (init, dataset_norm_stats, loss, chunk, execution, config_for_dataset, resolve_kernels):
         setattr(module, fn.__name__, fn)
     return module
 
@@ -152,3 +157,17 @@ def test_statistics_travel_in_the_variables():
              **{key: np.zeros((2, 32, 32, 3), np.uint8) for key in config.image_keys}}
     with pytest.raises(normalize.NormStatsError, match="no 'norm_stats' collection"):
         loss(bc.init(jax.random.key(0), config), batch, jax.random.key(0), False)
+
+
+def test_policy_folders_saved_before_the_model_interface_still_load():
+    # tests/fixtures/make_old_policy_fixtures.py: written by the code before variables carried their statistics
+    # and configs their kernels.
+    folder = Path(__file__).parents[1] / "fixtures" / "policies_before_model_interface"
+    expected = np.load(folder / "expected.npz")
+    obs = {key[len("obs."):]: expected[key] for key in expected.files if key.startswith("obs.")}
+    for name in ("bc", "act"):
+        policy = Policy.load(folder / f"{name}_tiny")
+        assert policy.model_type == name and policy.model_config.kernels.stem_conv == "space_to_depth"
+        assert set(policy.params[normalize.NORM_STATS]) == {OBS_STATE, ACTION}
+        chunk = jax.jit(policy.model_chunk_fn)(policy.params, obs)  # the model's chunk on raw observations
+        np.testing.assert_allclose(np.asarray(chunk), expected[f"{name}_chunk"], rtol=1e-6, atol=1e-6)

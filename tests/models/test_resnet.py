@@ -11,6 +11,9 @@ import numpy as np
 import pytest
 
 from jaxact.models import resnet, torchvision_io
+from jaxact.models.kernels import KernelConfig
+from jaxact.models.kernels.conv import stride2_conv_as_space_to_depth
+from jaxact.models.kernels.pooling import max_pool_3x3_s2, relu_max_pool_3x3_s2
 from jaxact.models.tensor_files import (
     TensorFileError,
     read_safetensors,
@@ -240,21 +243,19 @@ def test_stride2_conv_as_space_to_depth_equals_the_direct_conv(height, width):
     kernel = jnp.asarray(rng.normal(size=(7, 7, 3, 8)), jnp.float32)
     direct = jax.lax.conv_general_dilated(x, kernel, (2, 2), ((3, 3), (3, 3)),
                                           dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    np.testing.assert_allclose(resnet.stride2_conv_as_space_to_depth(x, kernel, 3), direct, atol=5e-5)
+    np.testing.assert_allclose(stride2_conv_as_space_to_depth(x, kernel, 3), direct, atol=5e-5)
     grads = [jax.grad(lambda k, f=f: jnp.sum(jnp.tanh(f(k))))(kernel) for f in (
-        lambda k: resnet.stride2_conv_as_space_to_depth(x, k, 3),
+        lambda k: stride2_conv_as_space_to_depth(x, k, 3),
         lambda k: jax.lax.conv_general_dilated(x, k, (2, 2), ((3, 3), (3, 3)),
                                                dimension_numbers=("NHWC", "HWIO", "NHWC")))]
     np.testing.assert_allclose(grads[0], grads[1], rtol=1e-4, atol=1e-4)
 
 
-def test_resnet_with_the_space_to_depth_stem_keeps_its_output(monkeypatch):
-    model = resnet.ResNet18()
+def test_resnet_with_the_space_to_depth_stem_keeps_its_output():
+    model = resnet.ResNet18()  # KernelConfig().stem_conv == "space_to_depth"
     images = jnp.asarray(np.random.default_rng(2).random((2, 48, 64, 3)), jnp.float32)
     variables = model.init(jax.random.key(0), images)
-    monkeypatch.setattr(resnet, "STEM_SPACE_TO_DEPTH", False)
-    direct = model.apply(variables, images)
-    monkeypatch.setattr(resnet, "STEM_SPACE_TO_DEPTH", True)
+    direct = resnet.ResNet18(kernels=KernelConfig(stem_conv="direct")).apply(variables, images)
     np.testing.assert_allclose(model.apply(variables, images), direct, rtol=1e-4, atol=1e-5)
 
 
@@ -265,14 +266,14 @@ def test_max_pool_backward_gives_each_window_gradient_to_its_first_maximum():
     for shape in ((2, 9, 11, 3), (1, 10, 8, 2)):
         x = jnp.round(2 * jax.random.normal(jax.random.key(shape[1]), shape))
         reference = lambda z: nn.max_pool(z, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))  # noqa: E731
-        y = resnet.max_pool_3x3_s2(x)
+        y = max_pool_3x3_s2(x)
         np.testing.assert_array_equal(y, reference(x))
         weights = jax.random.normal(jax.random.key(7), y.shape)
-        grad = jax.grad(lambda z: jnp.sum(resnet.max_pool_3x3_s2(z) * weights))(x)
+        grad = jax.grad(lambda z: jnp.sum(max_pool_3x3_s2(z) * weights))(x)
         want = jax.grad(lambda z: jnp.sum(reference(z) * weights))(x)
         np.testing.assert_allclose(grad, want, atol=1e-6)
     # One window, all equal: the whole gradient goes to its first (top-left) element.
-    grad = jax.grad(lambda z: resnet.max_pool_3x3_s2(z)[0, 0, 0, 0])(jnp.ones((1, 2, 2, 1)))
+    grad = jax.grad(lambda z: max_pool_3x3_s2(z)[0, 0, 0, 0])(jnp.ones((1, 2, 2, 1)))
     np.testing.assert_array_equal(grad[0, :, :, 0], [[1.0, 0.0], [0.0, 0.0]])
 
 
@@ -280,29 +281,31 @@ def test_fused_relu_max_pool_equals_relu_then_max_pool_in_values_and_gradients()
     # Integer-valued input around 0: ties, windows whose max is 0 or negative; odd and even sizes; bf16 too.
     for shape, dtype in (((2, 9, 11, 3), jnp.float32), ((1, 10, 8, 2), jnp.float32), ((2, 7, 6, 4), jnp.bfloat16)):
         x = jnp.round(1.5 * jax.random.normal(jax.random.key(shape[1]), shape) - 0.5).astype(dtype)
-        separate = lambda z: resnet.max_pool_3x3_s2(jax.nn.relu(z))  # noqa: E731
-        y = resnet.relu_max_pool_3x3_s2(x)
+        separate = lambda z: max_pool_3x3_s2(jax.nn.relu(z))  # noqa: E731
+        y = relu_max_pool_3x3_s2(x)
         assert y.dtype == dtype
         np.testing.assert_array_equal(np.asarray(y, np.float32), np.asarray(separate(x), np.float32))
         weights = jax.random.normal(jax.random.key(7), y.shape).astype(dtype)
-        grad = jax.grad(lambda z: jnp.sum((resnet.relu_max_pool_3x3_s2(z) * weights).astype(jnp.float32)))(x)
+        grad = jax.grad(lambda z: jnp.sum((relu_max_pool_3x3_s2(z) * weights).astype(jnp.float32)))(x)
         want = jax.grad(lambda z: jnp.sum((separate(z) * weights).astype(jnp.float32)))(x)
         np.testing.assert_array_equal(np.asarray(grad, np.float32), np.asarray(want, np.float32))
     # A window whose max is negative sends nothing back; a positive one sends to its first maximum.
     x = jnp.array([[-3.0, -1.0], [-1.0, -2.0]])[None, :, :, None]
-    np.testing.assert_array_equal(jax.grad(lambda z: resnet.relu_max_pool_3x3_s2(z).sum())(x), 0.0)
-    grad = jax.grad(lambda z: resnet.relu_max_pool_3x3_s2(z).sum())(-x)
+    np.testing.assert_array_equal(jax.grad(lambda z: relu_max_pool_3x3_s2(z).sum())(x), 0.0)
+    grad = jax.grad(lambda z: relu_max_pool_3x3_s2(z).sum())(-x)
     np.testing.assert_array_equal(grad[0, :, :, 0], [[1.0, 0.0], [0.0, 0.0]])
 
 
-def test_resnet_stem_fused_pool_is_the_same_function(monkeypatch):
-    model = resnet.ResNet18()
+def test_resnet_stem_fused_pool_is_the_same_function():
     images = jax.random.uniform(jax.random.key(0), (2, 40, 56, 3))
-    variables = model.init(jax.random.key(1), images)
-    loss = lambda params: jnp.sum(model.apply({**variables, "params": params}, images) ** 2)  # noqa: E731
-    fused_value, fused_grad = jax.value_and_grad(loss)(variables["params"])
-    monkeypatch.setattr(resnet, "FUSED_STEM_POOL", False)
-    value, grad = jax.value_and_grad(loss)(variables["params"])
+    variables = resnet.ResNet18().init(jax.random.key(1), images)
+
+    def loss(params, stem_pool):
+        model = resnet.ResNet18(kernels=KernelConfig(stem_pool=stem_pool))
+        return jnp.sum(model.apply({**variables, "params": params}, images) ** 2)
+
+    fused_value, fused_grad = jax.value_and_grad(loss)(variables["params"], "fused")
+    value, grad = jax.value_and_grad(loss)(variables["params"], "separate")
     np.testing.assert_allclose(fused_value, value, rtol=1e-6)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), fused_grad, grad)
 

@@ -16,12 +16,14 @@ The keep decision for each probability is ``hash(seed, index) >= rate * 2**32`` 
 (two rounds of the ``lowbias32`` mixer, the second keyed by the other seed word): each probability is dropped with
 probability ``rate`` (to 2**-32) independently of its neighbours, as with any dropout RNG. The draws are not
 torch's, as no JAX dropout's are.
+
+Which of these a model runs is its config's choice (:class:`jaxact.models.kernels.KernelConfig`), never decided
+here: :func:`flash_attention` (Pallas) where ``dropout_attention="pallas"``, :func:`cudnn_attention` where
+``attention="cudnn"``, the XLA formulations otherwise.
 """
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import functools
 
 import jax
@@ -29,7 +31,8 @@ import jax.numpy as jnp
 from jax import lax
 from jax.experimental import pallas as pl
 
-__all__ = ["attention", "dropout_keep_mask", "flash_attention", "hashed_dropout", "reference_attention"]
+__all__ = ["attention", "cudnn_attention", "dropout_keep_mask", "flash_attention", "hashed_dropout",
+           "reference_attention", "MAX_MASK_ELEMENTS"]
 
 
 def _mix32(x):
@@ -76,6 +79,13 @@ def _scores(q, k, key_mask):
     if key_mask is not None:
         scores = jnp.where(key_mask[:, None, None, :], scores, -jnp.inf)
     return scores
+
+
+def cudnn_attention(q, k, v, key_mask=None):
+    """cuDNN's fused (flash) attention through ``jax.nn.dot_product_attention``: softmax statistics in float32, no
+    dropout. Arguments as :func:`reference_attention` (q already scaled); GPU and 16-bit q only."""
+    mask = None if key_mask is None else key_mask[:, None, None, :]
+    return jax.nn.dot_product_attention(q, k, v, mask=mask, scale=1.0, implementation="cudnn")
 
 
 def reference_attention(q, k, v, key_mask=None, keep=None, rate: float = 0.0):
@@ -188,26 +198,6 @@ _attention.defvjp(_attention_fwd, _attention_bwd)
 # interpreter on any backend.
 
 _MASKED = -1e30
-
-# The kernels are custom calls that XLA cannot partition: inside a step sharded over several devices they would
-# run replicated on gathered inputs. A step traced for a multi-device mesh turns them off with
-# ``allow_fused_kernels(False)``; ``fused_kernels_allowed()`` is what callers check.
-_FUSED_KERNELS_ALLOWED = contextvars.ContextVar("jaxact_fused_kernels_allowed", default=True)
-
-
-def fused_kernels_allowed() -> bool:
-    return _FUSED_KERNELS_ALLOWED.get()
-
-
-@contextlib.contextmanager
-def allow_fused_kernels(allowed: bool):
-    """Within this block (e.g. while a step is traced), :func:`fused_kernels_allowed` returns ``allowed``."""
-    token = _FUSED_KERNELS_ALLOWED.set(bool(allowed))
-    try:
-        yield
-    finally:
-        _FUSED_KERNELS_ALLOWED.reset(token)
-
 
 def _keep(seed_ref, flat_base, rows, cols, key_len, rate):
     """Keep mask (block_q, block_k) for rows / cols of one (batch, head): the same hash as
