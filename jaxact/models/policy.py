@@ -1,7 +1,11 @@
 """The one policy interface for ACT, BC, the simulator and the robot.
 
-A ``Policy`` wraps a model's pure chunk function and its variables. Everything that matters for speed is a pure
-function over pytrees, batch-first, safe to ``jit`` and ``vmap``::
+``PolicyProtocol`` is what ``jaxact.sim.evaluate`` and the hardware loop take; learned policies (``Policy``), the
+scripted expert and the random baseline implement it, and ``PolicyBase`` gives any of them the object API.
+A ``Policy`` wraps a model's pure chunk function and its variables: ``policy.program`` (``PolicyProgram``: chunk
+function, spec, execution; hashable, no parameters) is what compiled code depends on, ``policy.params`` what it
+is called with. Everything that matters for speed is a pure function over pytrees, batch-first, safe to ``jit``
+and ``vmap``::
 
     state = policy.initial_state(batch_size)            # execution state (queue / ensembler / EMA), a dict pytree
     action, state = policy.step(params, state, obs)      # (B, A) raw units
@@ -43,9 +47,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Hashable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -57,6 +61,9 @@ from jaxact.models.normalize import unit_float_image
 __all__ = [
     "Execution",
     "PolicySpec",
+    "PolicyProtocol",
+    "PolicyBase",
+    "PolicyProgram",
     "Policy",
     "PolicyError",
     "prepare_observation",
@@ -238,52 +245,104 @@ def _ema(alpha, action, state):
 
 
 # ------------------------------------------------------------------------------------------------ policy
-class Policy:
-    """A chunk model plus its execution mode. See the module docstring for the pure and the object API.
+@runtime_checkable
+class PolicyProtocol(Protocol):
+    """What ``jaxact.sim.evaluate`` and the hardware loop take: learned policies (:class:`Policy`), the scripted
+    expert and the random baseline all implement it.
 
-    chunk_fn: ``(params, prepared_obs) -> (B, T, A)`` raw-unit action chunk; ``prepared_obs`` comes from
-        ``prepare_observation`` (state float32, images float32 in [0, 1]). Must be pure (jit-able).
-    params: the model's variables pytree handed to ``chunk_fn`` (e.g. ``{"params": ..., "batch_stats": ...}``).
-    spec: the observation keys and widths and the chunk length T.
-    execution: queue / temporal ensembling / EMA (see ``Execution``).
-    model_type, model_config, norm_stats: what ``save`` writes and ``load`` rebuilds from (optional otherwise).
+    The pure half: ``program`` (hashable, holds no parameters: what a compiled rollout depends on, so rollouts are
+    cached on it and the parameters are passed in) with ``initial_state(batch_size)`` and ``step(params, state,
+    obs) -> (action (B, A), state)``, the same two on the policy itself, and ``params`` (what to pass as
+    ``params``). ``uses_privileged_obs``: the policy reads the simulator's ``privileged.*`` truth.
+    ``control_hz``: the rate it runs at (None: any). The object API (``reset`` / ``select_action``, and
+    ``predict_chunk`` for chunk policies) keeps the state for you: :class:`PolicyBase` gives it to any policy.
     """
 
-    def __init__(
-        self,
-        chunk_fn: ChunkFn,
-        params: Any,
-        spec: PolicySpec,
-        execution: Execution = Execution(),
-        *,
-        model_type: str | None = None,
-        model_config: Any = None,
-        norm_stats: Mapping[str, Mapping[str, Any]] | None = None,
-    ):
-        if not isinstance(spec, PolicySpec):
-            raise PolicyError(f"Policy: spec must be a PolicySpec, got {type(spec).__name__}")
-        if not isinstance(execution, Execution):
-            raise PolicyError(f"Policy: execution must be an Execution, got {type(execution).__name__}")
-        if execution.mode == "queue" and execution.n_action_steps > spec.chunk_size:
-            raise PolicyError(
-                f"Policy: n_action_steps={execution.n_action_steps} exceeds the chunk size {spec.chunk_size}"
-            )
-        self.model_chunk_fn = chunk_fn
-        self.params = params
-        self.spec = spec
-        self.execution = execution
-        self.model_type = model_type
-        self.model_config = model_config
-        self.norm_stats = norm_stats
-        self._jit_step = jax.jit(self.step)
-        self._jit_chunk = jax.jit(self.chunk_fn)
-        self._state = None
-        self._batch_size = 0
+    uses_privileged_obs: bool
+    control_hz: float | None
 
-    # ---- pure functions ----
-    def chunk_fn(self, params, obs) -> jax.Array:
+    @property
+    def params(self) -> Any: ...
+
+    @property
+    def program(self) -> Hashable: ...
+
+    def initial_state(self, batch_size: int) -> Any: ...
+
+    def step(self, params: Any, state: Any, obs: Mapping[str, Any]) -> tuple[jax.Array, Any]: ...
+
+
+class PolicyBase:
+    """A policy's object API over its pure ``initial_state`` / ``step``: ``reset()`` at every episode start, then
+    ``select_action(obs) -> (B, A)`` numpy per tick (``step`` jitted once per policy). Subclasses define
+    ``initial_state`` and ``step``; ``program`` defaults to the policy itself (right for a frozen dataclass that
+    holds no parameters), ``params`` to None."""
+
+    uses_privileged_obs = False
+    control_hz: float | None = None
+
+    @property
+    def params(self) -> Any:
+        return None
+
+    @property
+    def program(self) -> Hashable:
+        return self
+
+    def initial_state(self, batch_size: int) -> Any:
+        raise NotImplementedError
+
+    def step(self, params, state, obs):
+        raise NotImplementedError
+
+    def _inputs(self, obs) -> dict[str, Any]:
+        """The arrays ``step`` reads (strings such as 'task' dropped, so jit sees arrays only)."""
+        if not isinstance(obs, Mapping):
+            raise PolicyError(f"observation must be a dict of arrays, got {type(obs).__name__}")
+        return {k: v for k, v in obs.items() if not isinstance(v, (str, bytes))}
+
+    def _object_state(self) -> dict[str, Any]:
+        # Frozen dataclasses subclass this too: the object API's state lives beside their fields.
+        if "_object_api" not in self.__dict__:
+            object.__setattr__(self, "_object_api", {"jit_step": jax.jit(self.program.step), "state": None,
+                                                     "batch_size": 0})
+        return self.__dict__["_object_api"]
+
+    def reset(self) -> None:
+        """Start a new episode: the next ``select_action`` starts from ``initial_state`` (call at every start)."""
+        self._object_state()["state"] = None
+
+    def select_action(self, obs) -> np.ndarray:
+        """(B, A) numpy action for this tick, through the policy's state (queue, ensembler, EMA, plan)."""
+        inputs = self._inputs(obs)
+        if OBS_STATE not in inputs:
+            raise PolicyError(f"observation is missing {[OBS_STATE]}; it has {sorted(inputs)}")
+        batch = int(np.shape(inputs[OBS_STATE])[0]) if np.ndim(inputs[OBS_STATE]) else 0
+        api = self._object_state()
+        if api["state"] is None:
+            api["state"], api["batch_size"] = self.program.initial_state(batch), batch
+        elif batch != api["batch_size"]:
+            raise PolicyError(f"select_action: batch size changed from {api['batch_size']} to {batch} within an "
+                              "episode; call reset() first")
+        action, api["state"] = api["jit_step"](self.params, api["state"], inputs)
+        return np.asarray(action)
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyProgram:
+    """The pure, parameter-free half of a :class:`Policy`: its chunk function, spec and execution mode. Hashable
+    (by value for a registered model's ``ModelChunk``, by identity for a plain function): equal programs share
+    compiled rollouts, whose parameters are arguments."""
+
+    chunk_fn: ChunkFn
+    spec: PolicySpec
+    execution: Execution
+
+    uses_privileged_obs = False
+
+    def chunk(self, params, obs) -> jax.Array:
         """(B, T, A) raw-unit action chunk for a batch of raw observations (images uint8 or [0, 1] float)."""
-        chunk = self.model_chunk_fn(params, prepare_observation(obs, self.spec))
+        chunk = self.chunk_fn(params, prepare_observation(obs, self.spec))
         expected = (self.spec.chunk_size, self.spec.action_dim)
         if chunk.ndim != 3 or tuple(chunk.shape[1:]) != expected:
             raise PolicyError(f"the model's chunk_fn returned shape {tuple(chunk.shape)}; expected (B, *{expected})")
@@ -317,18 +376,95 @@ class Policy:
 
     def step(self, params, state, obs) -> tuple[jax.Array, dict[str, jax.Array]]:
         """One control tick: (action (B, A) raw units, next state). Pure; jit/vmap-able."""
-        chunk_fn = self.chunk_fn
         if self.execution.mode == "ensemble":
-            action, new_state = _ensemble_step(chunk_fn, self.execution.temporal_ensemble_coeff, params, state, obs)
+            action, new_state = _ensemble_step(self.chunk, self.execution.temporal_ensemble_coeff, params, state,
+                                               obs)
         else:
-            action, new_state = _queue_step(chunk_fn, self.execution.n_action_steps, params, state, obs)
+            action, new_state = _queue_step(self.chunk, self.execution.n_action_steps, params, state, obs)
         if self.execution.ema_alpha is not None:
             action, ema_state = _ema(jnp.float32(self.execution.ema_alpha), action, state)
             new_state.update(ema_state)
         return action, new_state
 
+
+class Policy(PolicyBase):
+    """A chunk model plus its execution mode. See the module docstring for the pure and the object API.
+
+    chunk_fn: ``(params, prepared_obs) -> (B, T, A)`` raw-unit action chunk; ``prepared_obs`` comes from
+        ``prepare_observation`` (state float32, images float32 in [0, 1]). Must be pure (jit-able) and hashable
+        (a function, or ``registry.ModelChunk``).
+    params: the model's variables pytree handed to ``chunk_fn`` (e.g. ``{"params": ..., "norm_stats": ...}``).
+    spec: the observation keys and widths and the chunk length T.
+    execution: queue / temporal ensembling / EMA (see ``Execution``).
+    model_type, model_config, norm_stats: what ``save`` writes and ``load`` rebuilds from (optional otherwise).
+    ``policy.program`` (:class:`PolicyProgram`) is everything but the parameters.
+    """
+
+    def __init__(
+        self,
+        chunk_fn: ChunkFn,
+        params: Any,
+        spec: PolicySpec,
+        execution: Execution = Execution(),
+        *,
+        model_type: str | None = None,
+        model_config: Any = None,
+        norm_stats: Mapping[str, Mapping[str, Any]] | None = None,
+    ):
+        if not isinstance(spec, PolicySpec):
+            raise PolicyError(f"Policy: spec must be a PolicySpec, got {type(spec).__name__}")
+        if not isinstance(execution, Execution):
+            raise PolicyError(f"Policy: execution must be an Execution, got {type(execution).__name__}")
+        if execution.mode == "queue" and execution.n_action_steps > spec.chunk_size:
+            raise PolicyError(
+                f"Policy: n_action_steps={execution.n_action_steps} exceeds the chunk size {spec.chunk_size}"
+            )
+        self._program = PolicyProgram(chunk_fn, spec, execution)
+        self._params = params
+        self.model_type = model_type
+        self.model_config = model_config
+        self.norm_stats = norm_stats
+        self._jit_chunk = jax.jit(self._program.chunk)
+
+    @property
+    def program(self) -> PolicyProgram:
+        return self._program
+
+    @property
+    def params(self) -> Any:
+        return self._params
+
+    @property
+    def spec(self) -> PolicySpec:
+        return self._program.spec
+
+    @property
+    def execution(self) -> Execution:
+        return self._program.execution
+
+    @property
+    def model_chunk_fn(self) -> ChunkFn:
+        return self._program.chunk_fn
+
+    # ---- pure functions ----
+    def chunk_fn(self, params, obs) -> jax.Array:
+        """(B, T, A) raw-unit action chunk for a batch of raw observations (images uint8 or [0, 1] float)."""
+        return self._program.chunk(params, obs)
+
+    def initial_state(self, batch_size: int) -> dict[str, jax.Array]:
+        """The execution state at an episode start, a dict pytree of (B, ...) arrays."""
+        return self._program.initial_state(batch_size)
+
+    def reset_where(self, state, done: jax.Array):
+        """Reset the worlds where ``done`` (B,) is true to the episode-start state; the others keep theirs."""
+        return self._program.reset_where(state, done)
+
+    def step(self, params, state, obs) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """One control tick: (action (B, A) raw units, next state). Pure; jit/vmap-able."""
+        return self._program.step(params, state, obs)
+
     # ---- object API ----
-    def _model_inputs(self, obs) -> dict[str, Any]:
+    def _inputs(self, obs) -> dict[str, Any]:
         """Only the arrays the model reads (drops 'task' strings, indices, ...), so jit sees arrays only."""
         if not isinstance(obs, Mapping):
             raise PolicyError(f"observation must be a dict of arrays, got {type(obs).__name__}")
@@ -337,27 +473,9 @@ class Policy:
             raise PolicyError(f"observation is missing {missing}; it has {sorted(obs)}")
         return {k: obs[k] for k in (OBS_STATE, *self.spec.image_keys)}
 
-    def reset(self) -> None:
-        """Start a new episode: the next select_action predicts afresh (call at every episode start)."""
-        self._state = None
-
     def predict_chunk(self, obs) -> np.ndarray:
         """(B, T, A) raw-unit chunk; does not touch the execution state."""
-        return np.asarray(self._jit_chunk(self.params, self._model_inputs(obs)))
-
-    def select_action(self, obs) -> np.ndarray:
-        """(B, A) raw-unit action for this tick, through the queue / ensembler / EMA state."""
-        inputs = self._model_inputs(obs)
-        batch = int(np.shape(inputs[OBS_STATE])[0]) if np.ndim(inputs[OBS_STATE]) else 0
-        if self._state is None:
-            self._state, self._batch_size = self.initial_state(batch), batch
-        elif batch != self._batch_size:
-            raise PolicyError(
-                f"select_action: batch size changed from {self._batch_size} to {batch} within an episode; "
-                "call reset() first"
-            )
-        action, self._state = self._jit_step(self.params, self._state, inputs)
-        return np.asarray(action)
+        return np.asarray(self._jit_chunk(self.params, self._inputs(obs)))
 
     def with_execution(self, execution: Execution) -> "Policy":
         """The same model and variables with another execution mode (e.g. queue vs ensembling)."""

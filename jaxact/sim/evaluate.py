@@ -6,11 +6,13 @@ the worlds of each batch sharded over all local devices.
     result["episodes"]                                     # per-episode table (list of dicts)
     result["summary"]                                      # JSON-able summary
 
-A policy is anything with ``initial_state(batch_size)`` and a pure ``step(params, state, obs) -> (action,
-state)`` over batched observations (``jaxact.models.policy.Policy``, ``ScriptedExpert``, ``RandomPolicy``).
-The policy's inference runs inside the same jitted loop as the physics and the renderer
-(ACT's queue or temporal ensembling, BC's EMA are part of its state). Policies see the dataset's keys only;
-the simulator's ``privileged.*`` truth goes only to a policy with ``uses_privileged_obs = True``.
+A policy is a ``jaxact.models.policy.PolicyProtocol``: ``jaxact.models.policy.Policy`` (ACT, BC, any registered
+model), ``ScriptedExpert``, ``RandomPolicy``. Its pure ``program.initial_state(batch_size)`` / ``program.step(
+params, state, obs) -> (action, state)`` run inside the same jitted loop as the physics and the renderer (ACT's
+queue or temporal ensembling, BC's EMA are part of its state); the compiled rollout is cached on the policy's
+``program`` and the env config (what changes the compiled code), and ``params`` are its argument, so the cache
+holds no parameters and a new policy of the same model and sizes compiles nothing. Policies see the dataset's
+keys only; the simulator's ``privileged.*`` truth goes only to a policy with ``uses_privileged_obs = True``.
 
 Episode ``i`` of a seed always starts from ``fold_in(PRNGKey(seed), i)``, whatever the batch size, so results
 are reproducible and batches can be resized. Subtasks: ``pick`` (the cube was lifted), ``place`` (it was in the
@@ -41,6 +43,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxact.features import CAMERA_TOP, CAMERA_WRIST, OBS_STATE
+from jaxact.models.policy import PolicyBase, PolicyProtocol
 from jaxact.sim import so101
 from jaxact.sim.env import BOWL_POS, CUBE_POS, EnvConfig, PickPlaceEnv, policy_observation
 
@@ -64,11 +67,12 @@ def wilson_interval(successes: int, trials: int, z: float = WILSON_Z95) -> tuple
 
 # ------------------------------------------------------------------------------------------ baseline policies
 @dataclasses.dataclass(frozen=True)
-class RandomPolicy:
+class RandomPolicy(PolicyBase):
     """Goals = the first observed pose + ``amplitude`` x uniform noise over each joint's range, redrawn every step.
 
     ``params = {"amplitude": a}`` (a runtime value): a = 1 flails over the whole range, a = 0 holds still
-    (``HOLD_PARAMS``). Both are 0% baselines; one compiled rollout serves every amplitude.
+    (``HOLD_PARAMS``). Both are 0% baselines; one compiled rollout serves every amplitude. A
+    ``PolicyProtocol`` whose ``program`` is itself (a frozen dataclass holding no parameters).
     """
 
     seed: int = 0
@@ -155,9 +159,11 @@ def padded_batch_size(batch_size: int, num_devices: int) -> int:
 
 
 @functools.lru_cache(maxsize=8)
-def compiled_rollout(config: EnvConfig, policy, batch_size: int, num_steps: int, num_video_worlds: int = 0,
+def compiled_rollout(config: EnvConfig, program, batch_size: int, num_steps: int, num_video_worlds: int = 0,
                      mesh: Mesh | None = None):
-    """The jitted rollout of one batch, cached per (config, policy, sizes, mesh) so repeated calls compile once.
+    """The jitted rollout of one batch, cached per (config, policy program, sizes, mesh) so repeated calls compile
+    once. ``program``: a policy's ``program`` (hashable, no parameters: ``initial_state``, ``step``,
+    ``uses_privileged_obs``); the parameters are the rollout's argument, never held by the cache.
 
     ``(params, episode_keys (B, 2)) -> trace`` with (numpy after ``device_get``): ``picked``/``placed``/
     ``returned_home`` (T, B) bool per step (latched); ``cube_start``/``bowl_pos`` (B, 3); ``state`` (T+1, B, 6)
@@ -174,7 +180,7 @@ def compiled_rollout(config: EnvConfig, policy, batch_size: int, num_steps: int,
     per_world = NamedSharding(mesh, PartitionSpec(WORLD_AXIS))
     replicated = NamedSharding(mesh, PartitionSpec())
     env = PickPlaceEnv(config)
-    privileged = bool(getattr(policy, "uses_privileged_obs", False))
+    privileged = bool(getattr(program, "uses_privileged_obs", False))
     camera_keys = [k for k in (CAMERA_TOP, CAMERA_WRIST) if config.render] if num_video_worlds else []
 
     def on_worlds(tree):
@@ -191,12 +197,12 @@ def compiled_rollout(config: EnvConfig, policy, batch_size: int, num_steps: int,
 
     def rollout(params, keys):
         state = on_worlds(jax.vmap(env.reset)(keys))
-        policy_state = on_worlds(policy.initial_state(batch_size))
+        policy_state = on_worlds(program.initial_state(batch_size))
         cube_start, bowl = state.obs[CUBE_POS], state.obs[BOWL_POS]
 
         def body(carry, _):
             state, policy_state = carry
-            action, policy_state = policy.step(params, policy_state, visible(state.obs))
+            action, policy_state = program.step(params, policy_state, visible(state.obs))
             seen = record(state)
             state = on_worlds(jax.vmap(env.step)(state, on_worlds(action)))
             out = {"picked": state.picked, "placed": state.placed, "returned_home": state.returned_home,
@@ -228,7 +234,8 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
              batch_size: int | None = None, *, params: Any = None, env_config: EnvConfig | None = None,
              num_steps: int | None = None, out_dir: str | os.PathLike | None = None, num_videos: int = 2,
              devices=None, verbose: bool = False) -> EvalResult:
-    """Roll ``policy`` out for ``num_episodes`` episodes of ``condition``; return rates, CIs and the table.
+    """Roll ``policy`` (a ``PolicyProtocol``) out for ``num_episodes`` episodes of ``condition``; return rates, CIs
+    and the table.
 
     params: the policy's variables (default ``policy.params``). env_config: camera sizes, rendering, control
     rate (its condition is replaced by ``condition``); learned policies need ``render=True`` and the image size
@@ -241,10 +248,12 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
     """
     if not isinstance(num_episodes, int) or num_episodes < 1:
         raise ValueError(f"evaluate: num_episodes must be an int >= 1, got {num_episodes!r}")
-    for name in ("initial_state", "step"):
-        if not callable(getattr(policy, name, None)):
-            raise TypeError(f"evaluate: policy {type(policy).__name__} has no {name}(); expected the jaxact "
-                            f"policy interface initial_state(batch_size), step(params, state, obs)")
+    if not isinstance(policy, PolicyProtocol):
+        missing = [name for name in ("initial_state", "step", "program", "params", "uses_privileged_obs",
+                                     "control_hz") if not hasattr(policy, name)]
+        raise TypeError(f"evaluate: policy {type(policy).__name__} is not a jaxact PolicyProtocol (it lacks "
+                        f"{missing}); expected initial_state(batch_size), step(params, state, obs), program, "
+                        "params, uses_privileged_obs and control_hz (jaxact.models.policy.PolicyBase gives them)")
     config = dataclasses.replace(env_config or EnvConfig(), condition=condition)
     batch_size = min(num_episodes, 64) if batch_size is None else int(batch_size)
     if batch_size < 1:
@@ -252,8 +261,8 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
     num_steps = config.episode_steps if num_steps is None else int(num_steps)
     if num_steps < 1:
         raise ValueError(f"evaluate: num_steps must be >= 1, got {num_steps}")
-    params = getattr(policy, "params", None) if params is None else params
-    policy_hz = getattr(policy, "control_hz", None)
+    params = policy.params if params is None else params
+    policy_hz = policy.control_hz
     if policy_hz is not None and float(policy_hz) != float(config.control_hz):
         raise ValueError(f"evaluate: policy.control_hz={policy_hz} differs from the env's control_hz="
                          f"{config.control_hz}")
@@ -262,7 +271,7 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
     mesh = world_mesh(devices)
     num_devices = int(mesh.devices.size)
     worlds = padded_batch_size(batch_size, num_devices)  # batch_size episodes + dummy worlds, dropped
-    rollout = compiled_rollout(config, policy, worlds, num_steps, num_videos, mesh)
+    rollout = compiled_rollout(config, policy.program, worlds, num_steps, num_videos, mesh)
     num_batches = -(-num_episodes // batch_size)
     indices = np.arange(num_batches * batch_size)  # the last batch is padded with extra episodes, discarded
     keys = episode_keys(seed, indices)

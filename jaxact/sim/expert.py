@@ -15,9 +15,11 @@ Privileged observation: the expert reads the simulator truth that ``PickPlaceEnv
 ``privileged.episode_seed`` (uint32, the source of its noise), plus ``observation.state``. It says so with
 ``uses_privileged_obs = True``; ``jaxact.sim.evaluate`` hides those keys from every other policy.
 
-Policy interface (the same as ``jaxact.models.policy``): ``state = expert.initial_state(batch_size)``;
-``action, state = expert.step(params, state, obs)`` with batched obs (B, ...) and action (B, 6) in LeRobot units;
-``params`` is ``expert.params`` (None: nothing is learned).
+Policy interface (``jaxact.models.policy.PolicyProtocol``, as every jaxact policy): ``state =
+expert.initial_state(batch_size)``; ``action, state = expert.step(params, state, obs)`` with batched obs (B, ...)
+and action (B, 6) in LeRobot units; ``params`` is ``expert.params`` (None: nothing is learned); ``program`` is the
+expert itself (a frozen dataclass: compiled rollouts are cached on its settings); ``reset`` / ``select_action``
+from ``PolicyBase``.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.features import OBS_STATE
+from jaxact.models.policy import PolicyBase
 from jaxact.sim import so101
 from jaxact.sim.env import BOWL_POS, CUBE_POS, CUBE_QUAT, EPISODE_SEED
 
@@ -139,7 +142,7 @@ class ExpertTiming:
 
 
 @dataclasses.dataclass(frozen=True)
-class ScriptedExpert:
+class ScriptedExpert(PolicyBase):
     """Open-loop IK waypoint expert (see the module docstring). Pure ``initial_state``/``step``."""
 
     control_hz: float = 10.0

@@ -2,7 +2,10 @@
 when it holds still or flails, and the written summary / table / side-by-side videos."""
 
 import csv
+import dataclasses
+import gc
 import json
+import weakref
 from pathlib import Path
 
 import av
@@ -12,9 +15,9 @@ import numpy as np
 import pytest
 
 from jaxact.features import OBS_STATE
-from jaxact.models.policy import Execution, Policy, PolicySpec
+from jaxact.models.policy import Execution, Policy, PolicyBase, PolicyProgram, PolicyProtocol, PolicySpec
 from jaxact.sim import HOLD_PARAMS, RandomPolicy, ScriptedExpert, evaluate, so101, wilson_interval
-from jaxact.sim.evaluate import episode_keys
+from jaxact.sim.evaluate import compiled_rollout, episode_keys
 from sim_cases import EXPERT_EPISODES, PHYSICS, RENDERED, expert_physics_run, expert_rendered_run
 
 
@@ -55,38 +58,77 @@ def _jittery_chunk_fn(params, obs):
     return jnp.clip(chunk, so101.JOINT_LOWER_LEROBOT, so101.JOINT_UPPER_LEROBOT)
 
 
-class _KeyRecordingPolicy:
-    """Delegates to a jaxact Policy and records which observation keys evaluate hands it."""
+@dataclasses.dataclass(frozen=True)
+class _KeyRecordingProgram:
+    """A policy program that records which observation keys the rollout hands it (the record is not part of its
+    identity, so equal inner programs share a compiled rollout)."""
 
-    def __init__(self, policy):
-        self.policy, self.params, self.seen_keys = policy, policy.params, set()
+    inner: PolicyProgram
+    seen_keys: set = dataclasses.field(default_factory=set, compare=False)
+    uses_privileged_obs = False
 
     def initial_state(self, batch_size):
-        return self.policy.initial_state(batch_size)
+        return self.inner.initial_state(batch_size)
 
     def step(self, params, state, obs):
-        self.seen_keys |= set(obs)
-        return self.policy.step(params, state, obs)
+        self.seen_keys.update(obs)
+        return self.inner.step(params, state, obs)
 
 
-@pytest.fixture(scope="module")
-def jaxact_policy():
+class _KeyRecordingPolicy(PolicyBase):
+    """A jaxact Policy behind a recording program: any object with the PolicyProtocol's members is a policy."""
+
+    def __init__(self, policy, seen_keys):
+        self.policy, self._program = policy, _KeyRecordingProgram(policy.program, seen_keys)
+
+    @property
+    def params(self):
+        return self.policy.params
+
+    @property
+    def program(self):
+        return self._program
+
+    def initial_state(self, batch_size):
+        return self._program.initial_state(batch_size)
+
+    def step(self, params, state, obs):
+        return self._program.step(params, state, obs)
+
+
+def _jaxact_policy(amplitude, seen_keys):
     spec = PolicySpec(image_keys=(), state_dim=6, action_dim=6, chunk_size=_CHUNK)
-    policy = Policy(_jittery_chunk_fn, {"amplitude": jnp.float32(0.0)}, spec, Execution(n_action_steps=4))
-    return _KeyRecordingPolicy(policy)
+    policy = Policy(_jittery_chunk_fn, {"amplitude": jnp.float32(amplitude)}, spec, Execution(n_action_steps=4))
+    return _KeyRecordingPolicy(policy, seen_keys)
 
 
-def test_a_jaxact_policy_that_holds_still_or_flails_scores_zero(jaxact_policy):
-    # the policy's inference (chunk + action queue) runs inside the jitted, vmapped rollout; one compile serves
-    # both parameter sets
-    hold = evaluate(jaxact_policy, num_episodes=2, batch_size=2, env_config=PHYSICS, num_steps=40)
-    assert jaxact_policy.seen_keys == {OBS_STATE}  # the simulator's privileged truth stays hidden
+def test_a_jaxact_policy_that_holds_still_or_flails_scores_zero():
+    # The policy's inference (chunk + action queue) runs inside the jitted, vmapped rollout. The rollout is cached
+    # on the policy's program (no parameters), so a second policy of the same model compiles nothing, and the
+    # cache keeps no policy (and no parameters) alive.
+    seen_keys = set()
+    hold_policy = _jaxact_policy(0.0, seen_keys)
+    assert isinstance(hold_policy, PolicyProtocol)
+    hold = evaluate(hold_policy, num_episodes=2, batch_size=2, env_config=PHYSICS, num_steps=40)
+    assert seen_keys == {OBS_STATE}  # the simulator's privileged truth stays hidden
     assert hold["pick"]["rate"] == 0.0 and hold["place"]["rate"] == 0.0 and hold["full"]["rate"] == 0.0
     assert hold["full"]["ci95"][0] == 0.0 and hold["full"]["ci95"][1] > 0.5  # two episodes say little
-    flail = evaluate(jaxact_policy, params={"amplitude": jnp.float32(1.0)}, num_episodes=2, batch_size=2,
-                     env_config=PHYSICS, num_steps=40)
+    before = compiled_rollout.cache_info()
+    flail_policy = _jaxact_policy(1.0, set())
+    assert flail_policy.program == hold_policy.program
+    flail = evaluate(flail_policy, num_episodes=2, batch_size=2, env_config=PHYSICS, num_steps=40)
+    after = compiled_rollout.cache_info()
+    assert (after.hits, after.misses) == (before.hits + 1, before.misses)
     assert flail["full"]["rate"] == 0.0 and flail["place"]["rate"] == 0.0
     assert hold.summary["num_steps"] == 40
+    # params= overrides the policy's own (the same compiled rollout again)
+    again = evaluate(hold_policy, params=flail_policy.params, num_episodes=2, batch_size=2, env_config=PHYSICS,
+                     num_steps=40)
+    assert again.episodes == flail.episodes
+    held = weakref.ref(flail_policy.policy)
+    del flail_policy
+    gc.collect()
+    assert held() is None
 
 
 def test_random_policy_draws_goals_in_range_and_holds_with_zero_amplitude():
@@ -103,6 +145,12 @@ def test_random_policy_draws_goals_in_range_and_holds_with_zero_amplitude():
     held_again, _ = step(HOLD_PARAMS, state, {OBS_STATE: obs[OBS_STATE] + 5.0})
     np.testing.assert_allclose(held, obs[OBS_STATE])
     np.testing.assert_allclose(held_again, obs[OBS_STATE])  # the first observed pose, not the latest
+    # The same policy through the object API of every jaxact policy (PolicyProtocol + PolicyBase).
+    assert isinstance(policy, PolicyProtocol) and policy.program is policy
+    policy.reset()
+    np.testing.assert_allclose(policy.select_action(obs), first)
+    np.testing.assert_allclose(policy.select_action({OBS_STATE: obs[OBS_STATE] + 5.0, "task": "pick"}), second)
+    assert isinstance(ScriptedExpert(), PolicyProtocol) and ScriptedExpert().program == ScriptedExpert()
 
 
 def test_result_files_summary_table_and_side_by_side_videos():
@@ -129,7 +177,7 @@ def test_result_files_summary_table_and_side_by_side_videos():
 def test_bad_arguments_are_refused_before_any_rollout():
     with pytest.raises(ValueError, match="num_episodes"):
         evaluate(ScriptedExpert(), num_episodes=0)
-    with pytest.raises(TypeError, match="initial_state"):
+    with pytest.raises(TypeError, match="not a jaxact PolicyProtocol.*initial_state"):
         evaluate(object(), num_episodes=1)
     with pytest.raises(ValueError, match="control_hz"):
         evaluate(ScriptedExpert(control_hz=20.0), num_episodes=1, env_config=PHYSICS)
