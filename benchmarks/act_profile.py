@@ -16,7 +16,8 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
 * ``baseline``: the same step from the code under ``--baseline-root`` (a copy of ``jaxact/`` before the
   speed-ups, e.g. ``git archive <commit> jaxact | tar -x -C .baseline``); skipped when that folder is absent.
 * ``optax_norm``: ``new`` with ``optax.global_norm`` (one reduction per leaf) for the clip's grad norm
-  instead of ``train.global_norm`` (groups of 32 concatenated leaves): what the grouped norm buys.
+  instead of ``train.global_norm`` (groups of 32 concatenated leaves): what the grouped norm buys (the step's
+  module attribute ``train.step.global_norm`` swapped in this part's process).
 * ``separate_stem_pool``: ``new`` with the stem's ReLU then max-pool as two ops (``KernelConfig(stem_pool=
   "separate")``) instead of the fused ReLU + max-pool that keeps only an int8 index: what the fused one buys.
 * ``param_norm_metric``: ``new`` plus the params' norm computed in every step (as before run 11) instead of on
@@ -221,7 +222,10 @@ def run_train_step(args, part: str) -> dict:
     if part == "optax_norm":
         import optax
 
-        train.global_norm = optax.global_norm
+        if hasattr(train, "step"):  # the train package: the step reads its own module's global_norm
+            train.step.global_norm = optax.global_norm
+        else:
+            train.global_norm = optax.global_norm
     if part == "xla_attention":
         import jax.numpy as jnp
 

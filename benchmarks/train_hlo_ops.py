@@ -28,7 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim_hlo_ops import OPCODE, PLUMBING, computations  # noqa: E402  (benchmarks/ is on sys.path when run)
+from act_profile import flat_adamw  # noqa: E402  (benchmarks/ is on sys.path when run)
+from sim_hlo_ops import OPCODE, PLUMBING, computations  # noqa: E402
 from train_step import benchmark_config, benchmark_train_step, benchmark_variables, make_batch  # noqa: E402
 
 _MODULES = ("backbone", "vae_encoder", "encoder", "decoder")
@@ -75,24 +76,24 @@ def main(argv=None) -> int:
     import optax
 
     from jaxact.models import act, train
-    from jaxact.models.train import create_train_state
+    from jaxact.models.train import TrainConfig, create_train_state
 
-    global_norm, adam_like = train.global_norm, train._adam_like
+    global_norm = train.step.global_norm
     for variant in args.variants:
-        train.global_norm = optax.global_norm if variant == "optax_norm" else global_norm
-        train._adam_like = ((lambda config, lr: optax.flatten(adam_like(config, lr))) if variant == "flat_adam"
-                            else adam_like)
+        # optax_norm: the step's grad-norm metric (which the clip takes) from optax, one reduction per leaf.
+        train.step.global_norm = optax.global_norm if variant == "optax_norm" else global_norm
         config, norm_stats = benchmark_config(tuple(args.image_size), args.tiny, args.dtype)
         config = act.resolve_kernels(config)
         variables = benchmark_variables(config, norm_stats)
-        step, optimizer = benchmark_train_step(config, norm_stats, args.dtype, 2, 1)
+        flat = flat_adamw(train, TrainConfig.act_study(compute_dtype=args.dtype)) if variant == "flat_adam" else None
+        step, optimizer = benchmark_train_step(config, norm_stats, args.dtype, 2, 1, optimizer=flat)
         state = step.place_state(create_train_state(variables, optimizer, seed=0))
         batch = step.place_batch(make_batch(np.random.default_rng(0), config, 2, tuple(args.image_size)))
         hlo = step.jitted.lower(state, batch).compile().as_text()
         print(json.dumps({"benchmark": "train_hlo_ops", "variant": variant, "dtype": args.dtype,
                           "parameter_leaves": len(jax.tree.leaves(variables["params"])), **count_ops(hlo),
                           "backend": jax.default_backend(), "jax": jax.__version__}), flush=True)
-    train.global_norm, train._adam_like = global_norm, adam_like
+    train.step.global_norm = global_norm
     return 0
 
 

@@ -107,8 +107,9 @@ def benchmark_config(image_size: tuple[int, int], tiny: bool, dtype: str = "floa
     return config, norm_stats
 
 
-def benchmark_train_step(config, norm_stats: dict, dtype: str, global_batch: int, num_devices: int):
-    """(step, optimizer) of the study's ACT recipe in ``dtype``, data parallel over the first ``num_devices``."""
+def benchmark_train_step(config, norm_stats: dict, dtype: str, global_batch: int, num_devices: int, optimizer=None):
+    """(step, optimizer) of the study's ACT recipe in ``dtype``, data parallel over the first ``num_devices``
+    (``optimizer``: another optax optimizer instead of the preset's)."""
     import functools
 
     import jax
@@ -119,7 +120,8 @@ def benchmark_train_step(config, norm_stats: dict, dtype: str, global_batch: int
 
     del norm_stats  # in the variables (benchmark_variables)
     mesh = Mesh(np.asarray(jax.local_devices()[:num_devices]), (DATA_AXIS,))
-    optimizer = make_optimizer(TrainConfig.act_study(compute_dtype=dtype, batch_size=global_batch))
+    if optimizer is None:
+        optimizer = make_optimizer(TrainConfig.act_study(compute_dtype=dtype, batch_size=global_batch))
     loss_fn = functools.partial(act.loss, config=config)
     return make_train_step(loss_fn, optimizer, mesh=mesh, compute_dtype=dtype), optimizer
 

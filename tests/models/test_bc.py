@@ -14,7 +14,7 @@ from jaxact.models.normalize import with_norm_stats
 from jaxact.models.policy import Execution, Policy, PolicyError
 from jaxact.models.resnet import init_resnet18
 from jaxact.models.torchvision_io import flax_to_torchvision
-from jaxact.models.train import BatchSpec
+from jaxact.testing import BatchSpec
 
 NORM_STATS = {
     OBS_STATE: {"mean": np.linspace(-10, 10, 6).astype(np.float32), "std": np.full(6, 20.0, np.float32)},

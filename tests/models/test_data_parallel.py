@@ -14,8 +14,6 @@ from jaxact.models.bc import BCConfig
 from jaxact.models.normalize import with_norm_stats
 from jaxact.models.train import (
     DATA_AXIS,
-    BatchSpec,
-    FakeLoader,
     TrainConfig,
     TrainConfigError,
     fit,
@@ -24,6 +22,7 @@ from jaxact.models.train import (
     make_train_step,
     read_metrics,
 )
+from jaxact.testing import BatchSpec, FakeLoader
 
 BC_TINY = BCConfig.tiny()
 BC_SPEC = BatchSpec((CAMERA_TOP, CAMERA_WRIST), image_size=(32, 32), action_horizon=1)

@@ -16,8 +16,6 @@ from jaxact.models import bc
 from jaxact.models.bc import BCConfig
 from jaxact.models.normalize import with_norm_stats
 from jaxact.models.train import (
-    BatchSpec,
-    FakeLoader,
     TrainConfig,
     TrainConfigError,
     backbone_labels,
@@ -30,6 +28,7 @@ from jaxact.models.train import (
     make_train_step,
     read_metrics,
 )
+from jaxact.testing import BatchSpec, FakeLoader
 
 BC_TINY = BCConfig.tiny()
 SPEC = BatchSpec((CAMERA_TOP, CAMERA_WRIST), image_size=(32, 32), action_horizon=1)
