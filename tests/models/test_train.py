@@ -232,9 +232,11 @@ def test_frozen_constants_are_never_updated():
 
 
 def test_early_stopping_triggers_after_patience_evaluations(tmp_path):
-    # lr = 0: the validation MAE never improves after the first evaluation, so patience 2 stops at the 3rd.
-    config = TrainConfig.bc_study(batch_size=4, steps=1000, lr=0.0, backbone_lr=0.0, eval_every=2,
-                                  save_every=1000, early_stopping_patience=2, log_every=2)
+    # A tiny lr and a min_delta of 1 (raw units): the validation MAE never improves by more after the first
+    # evaluation, so patience 2 stops at the 3rd.
+    config = TrainConfig.bc_study(batch_size=4, steps=1000, lr=1e-12, backbone_lr=1e-12, eval_every=2,
+                                  save_every=1000, early_stopping_patience=2, early_stopping_min_delta=1.0,
+                                  log_every=2)
     result = fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4),
                  val_data=FakeLoader(SPEC, 4, seed=5, num_batches=1), run_dir=tmp_path, progress=False)
     assert result.stopped_early and result.step == 6
@@ -261,9 +263,63 @@ def test_requested_logger_that_is_not_installed_is_a_clear_error(tmp_path, monke
         TrainConfig(report_to=("mlflow",))
 
 
+class _PoisonedLoader(FakeLoader):
+    """A FakeLoader whose batch ``bad`` (0-based) holds NaN states: a corrupt sample injected at one step."""
+
+    def __init__(self, spec, batch_size, bad):
+        super().__init__(spec, batch_size, seed=0)
+        self.bad = bad
+
+    def batch(self, index):
+        batch = super().batch(index)
+        if index == self.bad:
+            batch["observation.state"] = np.full_like(batch["observation.state"], np.nan)
+        return batch
+
+
+@pytest.mark.parametrize("bad_step", [1, 2, 3, 5])
+def test_a_run_whose_loss_goes_non_finite_stops_and_keeps_only_finite_checkpoints(tmp_path, bad_step):
+    # Checks at the log (every 3) and save (every 2) points the loop syncs at anyway; the NaN comes at every phase.
+    from jaxact.models.checkpoint import Checkpointer
+    from jaxact.models.train import TrainingDivergedError
+
+    config = TrainConfig.bc_study(batch_size=4, steps=6, log_every=3, save_every=2, eval_every=100,
+                                  early_stopping_patience=None)
+    with pytest.raises(TrainingDivergedError, match=rf"step {bad_step}: the loss or the gradients are not finite"):
+        fit(config, linear_loss_fn, LINEAR_VARIABLES, _PoisonedLoader(SPEC, 4, bad=bad_step - 1), run_dir=tmp_path,
+            progress=False)
+    checkpointer = Checkpointer(tmp_path / "checkpoints", keep=config.keep_checkpoints)
+    steps = checkpointer.all_steps()
+    assert steps == [s for s in (2, 4) if s < bad_step][-config.keep_checkpoints:]
+    template = create_train_state(LINEAR_VARIABLES, make_optimizer(config), config.seed)
+    for step in steps:
+        state, _, _ = checkpointer.restore(template, step=step)
+        assert all(np.isfinite(leaf).all() for leaf in jax.tree_util.tree_leaves(jax.device_get(state.params)))
+    checkpointer.close()
+    assert not (tmp_path / "loss.png").exists()  # the run did not finish
+
+
+def test_a_diverging_pipeline_run_exports_no_policy(tmp_path):
+    # `jaxact train ... --lr 1e8`: BC's loss is NaN from step 2. The run stops with the error; the step-1
+    # checkpoint stays; no policy folder is written.
+    from jaxact.models.pipeline import train_policy
+    from jaxact.models.train import TrainingDivergedError
+
+    config = TrainConfig.bc_study(steps=4, batch_size=2, log_every=4, save_every=1, eval_every=100, lr=1e8,
+                                  backbone_lr=1e8, early_stopping_patience=None)
+    with pytest.raises(TrainingDivergedError, match="lower TrainConfig.lr"):
+        train_policy(DATASET, tmp_path, model_type="bc", model_overrides=dict(backbone="tiny", hidden_dims=(16,)),
+                     train_config=config, split=(3, 0, 0), image_size=(32, 32), progress=False)
+    assert not (tmp_path / "policy").exists()
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
+
+
 def test_bad_settings_name_the_field():
     with pytest.raises(TrainConfigError, match="TrainConfig.batch_size"):
         TrainConfig(batch_size=0)
+    for field, value in (("lr", 0.0), ("backbone_lr", 0.0), ("lr", float("nan")), ("lr", float("inf"))):
+        with pytest.raises(TrainConfigError, match=rf"TrainConfig.{field} must be a finite number > 0"):
+            TrainConfig(**{field: value})
     with pytest.raises(TrainConfigError, match="compute_dtype"):
         TrainConfig(compute_dtype="float16")
     with pytest.raises(TrainConfigError, match="optimizer"):

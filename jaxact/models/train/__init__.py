@@ -39,7 +39,7 @@ scalars that should include ``mae`` (raw units) for early stopping.
 from jaxact.models.train.args import add_train_arguments, split_from_args, train_config_from_args
 from jaxact.models.train.config import REPORTERS, TrainConfig, TrainConfigError
 from jaxact.models.train.data import dataset_loaders
-from jaxact.models.train.loop import CHECKPOINT_DIR, FitResult, fit
+from jaxact.models.train.loop import CHECKPOINT_DIR, FitResult, TrainingDivergedError, fit
 from jaxact.models.train.metrics import METRICS_FILE, PLOT_FILE, plot_metrics, read_metrics
 from jaxact.models.train.optimizer import backbone_labels, clip_by_global_norm_torch, global_norm, make_optimizer
 from jaxact.models.train.step import (DATA_AXIS, TrainState, TrainStep, create_train_state, evaluate,
@@ -61,6 +61,7 @@ __all__ = [
     "evaluate",
     "fit",
     "FitResult",
+    "TrainingDivergedError",
     "plot_metrics",
     "read_metrics",
     "dataset_loaders",

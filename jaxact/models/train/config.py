@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 __all__ = ["TrainConfig", "TrainConfigError", "REPORTERS"]
 
@@ -65,9 +66,12 @@ class TrainConfig:
             raise TrainConfigError(
                 f"TrainConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}"
             )
-        for name in ("lr", "backbone_lr", "weight_decay", "adam_eps"):
-            if not float(getattr(self, name)) >= 0:
-                raise TrainConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("lr", "backbone_lr"):  # 0 would train nothing; nan / inf diverge at once
+            if not 0 < float(getattr(self, name)) < math.inf:
+                raise TrainConfigError(f"TrainConfig.{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        for name in ("weight_decay", "adam_eps"):
+            if not 0 <= float(getattr(self, name)) < math.inf:
+                raise TrainConfigError(f"TrainConfig.{name} must be a finite number >= 0, got {getattr(self, name)!r}")
         if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
             raise TrainConfigError(f"TrainConfig.grad_clip_norm must be > 0 or None, got {self.grad_clip_norm!r}")
         if self.early_stopping_patience is not None and self.early_stopping_patience < 1:

@@ -17,12 +17,42 @@ import numpy as np
 from jaxact.models.train.config import TrainConfig, TrainConfigError
 from jaxact.models.train.metrics import PLOT_FILE, MetricsSink, NullSink, plot_metrics, read_metrics
 from jaxact.models.train.optimizer import make_optimizer
-from jaxact.models.train.step import (TrainState, _Sharded, create_train_state, evaluate, make_eval_step, make_mesh,
-                                      make_train_step)
+from jaxact.models.train.step import (FINITE, TrainState, _Sharded, create_train_state, evaluate, make_eval_step,
+                                      make_mesh, make_train_step)
 
-__all__ = ["CHECKPOINT_DIR", "FitResult", "fit"]
+__all__ = ["CHECKPOINT_DIR", "FitResult", "TrainingDivergedError", "fit"]
 
 CHECKPOINT_DIR = "checkpoints"
+
+
+class TrainingDivergedError(RuntimeError):
+    """The loss or the gradients of a training step were not finite (NaN or inf): the run stopped there."""
+
+
+class _DivergenceCheck:
+    """The steps' ``finite`` flags since the last check, read back only where ``fit`` syncs anyway (logging,
+    validation, checkpoints): no host round trip per step."""
+
+    def __init__(self):
+        self.pending: list[tuple[int, dict[str, jax.Array]]] = []
+
+    def add(self, step: int, metrics: dict[str, jax.Array]) -> None:
+        self.pending.append((step, {k: metrics[k] for k in (FINITE, "loss", "grad_norm")}))
+
+    def check(self, config: TrainConfig, checkpointer) -> None:
+        """Raise ``TrainingDivergedError`` naming the first non-finite step since the last check."""
+        pending, self.pending = jax.device_get(self.pending), []
+        for step, flags in pending:
+            if not bool(flags[FINITE]):
+                checkpointer.wait()
+                last = checkpointer.latest_step()
+                kept = (f"the last checkpoint, step {last}, holds the finite state before it" if last is not None
+                        else "no checkpoint was written before it")
+                raise TrainingDivergedError(
+                    f"step {step}: the loss or the gradients are not finite (loss {float(flags['loss'])}, grad norm "
+                    f"{float(flags['grad_norm'])}); training stopped and saved nothing of it: {kept}. The run "
+                    f"diverged: lower TrainConfig.lr (now {config.lr:g}, backbone {config.backbone_lr:g}) or check "
+                    "the data for NaN / inf values")
 
 
 @dataclasses.dataclass
@@ -68,6 +98,8 @@ def fit(
     resume: continue from the latest checkpoint in ``run_dir`` (exactly: step, optimizer, RNG, data order).
         Without it, a ``run_dir`` that already holds checkpoints is refused (nothing is overwritten).
     on_step: called as ``on_step(step, state)`` after every step (and its checkpoint, if any).
+    A step whose loss or gradients are not finite stops the run with ``TrainingDivergedError`` at the next
+    logging, validation or checkpoint step (no checkpoint of it is written; the earlier ones stay).
     """
     from jaxact.models.checkpoint import Checkpointer
 
@@ -129,6 +161,7 @@ def fit(
         bar = tqdm(total=config.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
     window: list[dict[str, jax.Array]] = []
     window_start = time.perf_counter()
+    divergence = _DivergenceCheck()
     try:
         batches = iter(train_data)
         while step < config.steps:
@@ -143,10 +176,11 @@ def fit(
                                        f"{config.batch_size} (use drop_last=True on the loader)")
             state, metrics = train_step(state, device_batch)
             step += 1
+            divergence.add(step, metrics)
             window.append(metrics)  # device scalars: read back only when logging (no sync per step)
             if step % config.log_every == 0 or step == config.steps:
                 host = jax.device_get(window)
-                means = {key: float(np.mean([m[key] for m in host])) for key in host[0]}
+                means = {key: float(np.mean([m[key] for m in host])) for key in host[0] if key != FINITE}
                 means["param_norm"] = float(train_step.param_norm(state))  # at this step, not a window mean
                 elapsed = time.perf_counter() - window_start
                 sink.write({"step": step, "split": "train", **means,
@@ -154,8 +188,10 @@ def fit(
                 if bar is not None:
                     bar.set_postfix(loss=f"{means['loss']:.4g}", refresh=False)
                 window, window_start = [], time.perf_counter()
+                divergence.check(config, checkpointer)
             val_metrics = None
             if eval_step is not None and (step % config.eval_every == 0 or step == config.steps):
+                divergence.check(config, checkpointer)
                 val_metrics = evaluate(eval_step, state, val_data, mesh=mesh, max_batches=config.val_max_batches)
                 improved = "val_mae" in val_metrics and (
                     early["best_val_mae"] is None
@@ -173,6 +209,7 @@ def fit(
                         and early["evals_without_improvement"] >= config.early_stopping_patience):
                     stopped_early = True
             if step % config.save_every == 0 or val_metrics is not None or step == config.steps or stopped_early:
+                divergence.check(config, checkpointer)  # no checkpoint of a diverged state
                 checkpointer.save(
                     step,
                     state,

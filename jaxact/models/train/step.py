@@ -21,10 +21,12 @@ from jaxact.models.normalize import NORM_STATS
 from jaxact.models.train.config import TrainConfigError
 from jaxact.models.train.optimizer import global_norm
 
-__all__ = ["DATA_AXIS", "TrainState", "create_train_state", "make_mesh", "make_train_step", "TrainStep",
+__all__ = ["DATA_AXIS", "FINITE", "TrainState", "create_train_state", "make_mesh", "make_train_step", "TrainStep",
            "make_eval_step", "evaluate"]
 
 DATA_AXIS = "data"
+# The train step's metric that says its loss and gradients were finite (a bool; not logged).
+FINITE = "finite"
 
 
 @flax.struct.dataclass
@@ -146,8 +148,9 @@ def make_train_step(
     """``train_step(state, batch) -> (state, metrics)``, jitted once (state replicated, batch on the data axis).
 
     metrics: the loss function's, plus ``grad_norm`` (before clipping; computed once and passed to the optimizer
-    as ``global_grad_norm``, which a first-in-chain :func:`clip_by_global_norm_torch` uses). ``TrainStep.param_norm(state)`` gives
-    the params' norm on demand (``fit`` logs it), so a step does not pay for it.
+    as ``global_grad_norm``, which a first-in-chain :func:`clip_by_global_norm_torch` uses) and ``finite`` (bool:
+    the loss and the gradients' norm are finite). ``TrainStep.param_norm(state)`` gives the params' norm on demand
+    (``fit`` logs it), so a step does not pay for it.
     """
     dtype = jnp.dtype(compute_dtype)
     mesh = mesh if mesh is not None else make_mesh()
@@ -171,6 +174,8 @@ def make_train_step(
         params = optax.apply_updates(state.params, updates)
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
         metrics.update(loss=loss, grad_norm=grad_norm)
+        # Read back by fit where it syncs anyway (logging, validation, checkpoints), never once per step.
+        metrics[FINITE] = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
         new_state = state.replace(params=params, opt_state=opt_state, step=state.step + 1,
                                   rng=jax.random.key_data(rng))
         return new_state, metrics
