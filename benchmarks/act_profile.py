@@ -13,15 +13,15 @@ prints one JSON line (ms per step after warm-up, ``block_until_ready`` on the fi
 * ``unfused_attention``: ``new`` with the training attention unfused (``KernelConfig(dropout_attention="xla")``:
   :func:`jaxact.models.kernels.attention.attention`, XLA kernels) instead of the fused Pallas kernels: what those
   buy.
-* ``baseline``: the same step from the code under ``--baseline-root`` (a copy of ``jaxact/`` before the
-  speed-ups, e.g. ``git archive <commit> jaxact | tar -x -C .baseline``); skipped when that folder is absent.
+* ``baseline``: the same step from the code under ``--baseline-root`` (a copy of another version's
+  ``jaxact/``, e.g. ``git archive <commit> jaxact | tar -x -C .baseline``); skipped when that folder is absent.
 * ``optax_norm``: ``new`` with ``optax.global_norm`` (one reduction per leaf) for the clip's grad norm
   instead of ``train.global_norm`` (groups of 32 concatenated leaves): what the grouped norm buys (the step's
   module attribute ``train.step.global_norm`` swapped in this part's process).
 * ``separate_stem_pool``: ``new`` with the stem's ReLU then max-pool as two ops (``KernelConfig(stem_pool=
   "separate")``) instead of the fused ReLU + max-pool that keeps only an int8 index: what the fused one buys.
-* ``param_norm_metric``: ``new`` plus the params' norm computed in every step (as before run 11) instead of on
-  demand at logging: what moving it out of the step buys.
+* ``param_norm_metric``: ``new`` plus the params' norm computed in every step instead of on demand at logging:
+  what moving it out of the step buys.
 * ``flat_adam``: ``new`` with each Adam of the optimizer wrapped in ``optax.flatten`` (moments as one flat
   vector per learning-rate group, so the update is a few large kernels instead of one per leaf): what that would
   buy; it changes the checkpointed optimizer-state layout, so it is not the default.

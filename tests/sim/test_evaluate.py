@@ -17,7 +17,7 @@ import pytest
 from jaxact.features import OBS_STATE
 from jaxact.models.policy import Execution, Policy, PolicyBase, PolicyProgram, PolicyProtocol, PolicySpec
 from jaxact.sim import HOLD_PARAMS, RandomPolicy, ScriptedExpert, evaluate, so101, wilson_interval
-from jaxact.sim.evaluate import compiled_rollout, episode_keys
+from jaxact.sim.evaluate import _compiled_rollout, episode_keys
 from sim_cases import EXPERT_EPISODES, PHYSICS, RENDERED, expert_physics_run, expert_rendered_run
 
 
@@ -113,11 +113,11 @@ def test_a_jaxact_policy_that_holds_still_or_flails_scores_zero():
     assert seen_keys == {OBS_STATE}  # the simulator's privileged truth stays hidden
     assert hold["pick"]["rate"] == 0.0 and hold["place"]["rate"] == 0.0 and hold["full"]["rate"] == 0.0
     assert hold["full"]["ci95"][0] == 0.0 and hold["full"]["ci95"][1] > 0.5  # two episodes say little
-    before = compiled_rollout.cache_info()
+    before = _compiled_rollout.cache_info()  # the cache behind compiled_rollout
     flail_policy = _jaxact_policy(1.0, set())
     assert flail_policy.program == hold_policy.program
     flail = evaluate(flail_policy, num_episodes=2, batch_size=2, env_config=PHYSICS, num_steps=40)
-    after = compiled_rollout.cache_info()
+    after = _compiled_rollout.cache_info()
     assert (after.hits, after.misses) == (before.hits + 1, before.misses)
     assert flail["full"]["rate"] == 0.0 and flail["place"]["rate"] == 0.0
     assert hold.summary["num_steps"] == 40

@@ -36,7 +36,8 @@ scalars that should include ``mae`` (raw units) for early stopping.
 """
 
 
-from jaxact.models.train.args import add_train_arguments, split_from_args, train_config_from_args
+from jaxact.models.train.args import (add_train_arguments, resume_from_args, split_from_args,
+                                     train_config_from_args)
 from jaxact.models.train.config import REPORTERS, TrainConfig, TrainConfigError
 from jaxact.models.train.data import dataset_loaders
 from jaxact.models.train.loop import CHECKPOINT_DIR, FitResult, TrainingDivergedError, fit
@@ -67,6 +68,7 @@ __all__ = [
     "dataset_loaders",
     "add_train_arguments",
     "train_config_from_args",
+    "resume_from_args",
     "split_from_args",
     "CHECKPOINT_DIR",
     "DATA_AXIS",

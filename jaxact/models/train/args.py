@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from jaxact.models.train.config import TrainConfig
 
-__all__ = ["add_train_arguments", "train_config_from_args", "split_from_args"]
+__all__ = ["add_train_arguments", "train_config_from_args", "resume_from_args", "split_from_args"]
 
 
 def add_train_arguments(parser, preset: TrainConfig) -> None:
@@ -28,7 +28,11 @@ def add_train_arguments(parser, preset: TrainConfig) -> None:
     parser.add_argument("--single-device", action="store_true", help="do not shard batches over local devices")
     parser.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (must be installed)")
     parser.add_argument("--tensorboard", action="store_true", help="also log to TensorBoard (tensorboardX)")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --run-dir from its newest intact checkpoint")
+    parser.add_argument("--resume-step", type=int, default=None, metavar="N",
+                        help="continue the run in --run-dir from its checkpoint of step N (newer steps are moved "
+                             "aside, not deleted)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--cache-dir", default=None, help="memory-map the decoded frames here instead of RAM")
 
@@ -43,6 +47,11 @@ def train_config_from_args(preset: TrainConfig, args) -> TrainConfig:
         compute_dtype="bfloat16" if args.bf16 else "float32", data_parallel=not args.single_device,
         report_to=tuple(name for name, on in (("wandb", args.wandb), ("tensorboard", args.tensorboard)) if on),
     )
+
+
+def resume_from_args(args) -> bool | int:
+    """``fit``'s ``resume`` from ``--resume`` / ``--resume-step N``."""
+    return args.resume_step if args.resume_step is not None else args.resume
 
 
 def split_from_args(values) -> tuple:

@@ -86,7 +86,7 @@ def fit(
     norm_stats: Mapping[str, Mapping[str, Any]] | None = None,
     model_type: str | None = None,
     model_config: Any = None,
-    resume: bool = False,
+    resume: bool | int = False,
     progress: bool = True,
     on_step: Callable[[int, TrainState], None] | None = None,
 ) -> FitResult:
@@ -95,8 +95,9 @@ def fit(
     train_data: an iterable of batches; iterated again when it ends (epochs). If it has ``state_dict`` /
         ``load_state_dict`` (``jaxact.data.Loader``), its position is checkpointed and restored.
     val_data: re-iterated for every evaluation (one finite pass each, capped by ``val_max_batches``).
-    resume: continue from the latest checkpoint in ``run_dir`` (exactly: step, optimizer, RNG, data order).
-        Without it, a ``run_dir`` that already holds checkpoints is refused (nothing is overwritten).
+    resume: True continues from the newest intact checkpoint in ``run_dir`` (exactly: step, optimizer, RNG, data
+        order), skipping newer corrupt ones with a warning (``Checkpointer.resume``); an int N continues from step
+        N. Without it, a ``run_dir`` that already holds checkpoints is refused (nothing is overwritten).
     on_step: called as ``on_step(step, state)`` after every step (and its checkpoint, if any).
     A step whose loss or gradients are not finite stops the run with ``TrainingDivergedError`` at the next
     logging, validation or checkpoint step (no checkpoint of it is written; the earlier ones stay).
@@ -122,15 +123,19 @@ def fit(
     state = create_train_state(variables, optimizer, config.seed)
     existing = checkpointer.latest_step()
     early = {"best_val_mae": None, "best_step": None, "evals_without_improvement": 0}
-    if existing is not None and not resume:
+    resume_step_asked = None if isinstance(resume, bool) or resume is None else int(resume)
+    if existing is not None and (resume is False or resume is None):
         checkpointer.close()
         raise TrainConfigError(
             f"{checkpointer.directory} already holds checkpoints (latest step {existing}); pass resume=True to "
             "continue that run, or choose another run_dir"
         )
+    if existing is None and resume_step_asked is not None:
+        checkpointer.close()
+        raise TrainConfigError(f"resume={resume_step_asked}: {checkpointer.directory} holds no checkpoint")
     resume_step = None
     if existing is not None:
-        state, loader_state, meta = checkpointer.restore(state, run_config=run_config)
+        state, loader_state, meta = checkpointer.resume(state, step=resume_step_asked, run_config=run_config)
         resume_step = int(state.step)
         early.update(meta.get("early_stopping", {}))
         if loader_state is not None:
