@@ -49,12 +49,13 @@ def export_act(out: Path, cameras: list[str], size: tuple[int, int], dim_model: 
 
     from jaxact.features import ACTION, IMAGE_PREFIX, OBS_STATE
     from jaxact.hw import export_policy
-    from jaxact.models import act
+    from jaxact.models import act, registry
 
     keys = tuple(IMAGE_PREFIX + name for name in cameras)
     config = act.ACTConfig(image_keys=keys, image_shapes=(size,) * len(keys), dim_model=dim_model,
                            chunk_size=chunk_size, n_action_steps=n_action_steps)
-    param_shapes, constant_shapes = jax.eval_shape(lambda: act.init_act(jax.random.key(0), config))
+    shapes = jax.eval_shape(lambda: act.init(jax.random.key(0), config))
+    param_shapes, constant_shapes = shapes["params"], shapes["constants"]
     rng = np.random.default_rng(0)
     params = jax.tree.map(lambda s: rng.normal(0, 0.02, s.shape).astype(s.dtype), param_shapes)
 
@@ -66,7 +67,8 @@ def export_act(out: Path, cameras: list[str], size: tuple[int, int], dim_model: 
     constants = jax.tree_util.tree_map_with_path(constant, constant_shapes)
     stats = {OBS_STATE: {"mean": np.zeros(6), "std": np.full(6, 30.0)},
              ACTION: {"mean": np.zeros(6), "std": np.full(6, 30.0)}}
-    policy = act.make_act_policy(config, params, constants, act.act_norm_stats(stats, config))
+    policy = registry.build_policy("act", config, {"params": params, "constants": constants},
+                                   act.dataset_norm_stats(stats, config))
     export_policy(policy, out, control_hz=hz)
 
 

@@ -5,7 +5,7 @@ path = resolve_backbone_weights("imagenet")          # torchvision's ResNet-18 (
 path = resolve_backbone_weights("https://host/resnet18-f37072fd.pth")   # any URL (file:// too)
 path = resolve_backbone_weights("weights/resnet18.safetensors")         # a local file, used as it is
 resolve_backbone_weights(None) is None                                   # also "none" / "random": random init
-train_policy(..., backbone_weights=path)             # jaxact.models.resnet.load_torchvision_resnet18 reads it
+train_policy(..., backbone_weights=path)             # jaxact.models.torchvision_io.load_torchvision_resnet18 reads it
 ```
 
 Cache: ``$JAXACT_CACHE`` if set, else ``~/.cache/jaxact/weights``; a file keeps its URL's name. A download is

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import save as safetensors_save
 
-from jaxact.models import resnet
+from jaxact.models import torchvision_io
 from jaxact.models.tensor_files import (
     TensorFileError,
     read_safetensors,
@@ -195,9 +195,9 @@ def test_pth_reader_refuses_legacy_and_broken_files(tmp_path):
     with pytest.raises(TensorFileError, match="data.pkl"):
         read_torch_state_dict(broken)
     with pytest.raises(TensorFileError, match="no such"):
-        resnet.load_torchvision_resnet18(tmp_path / "missing.pth")
+        torchvision_io.load_torchvision_resnet18(tmp_path / "missing.pth")
     with pytest.raises(TensorFileError, match="suffix"):
-        resnet.load_torchvision_resnet18(tmp_path / "weights.npz")
+        torchvision_io.load_torchvision_resnet18(tmp_path / "weights.npz")
 
 
 def test_a_stride_zero_view_cannot_ask_for_more_than_its_storage(tmp_path):
@@ -264,7 +264,7 @@ def test_nan_weights_are_reported_not_served(tmp_path):
         read_tensor_file(st)
     assert np.isnan(read_safetensors(st, allow_nan=True)["conv.weight"]).sum() == 2
     with pytest.raises(TensorFileError, match=r"nan\.pth: NaN"):
-        resnet.load_torchvision_resnet18(pth)
+        torchvision_io.load_torchvision_resnet18(pth)
 
 
 # ---------------------------------------------------------------------------------------------- safetensors
@@ -330,8 +330,8 @@ def test_written_files_are_byte_identical_to_lerobots(tmp_path):
 
 
 def test_save_lerobot_writes_lerobots_bytes(tmp_path):
-    from jaxact.models import act, lerobot_io
+    from jaxact.models import lerobot_io
 
-    out = act.save_lerobot(act.load_lerobot(LEROBOT06), tmp_path / "pretrained_model")
+    out = lerobot_io.save_lerobot(lerobot_io.load_lerobot(LEROBOT06), tmp_path / "pretrained_model")
     for name in (lerobot_io.WEIGHTS_FILE, lerobot_io.NORMALIZER_STATE_FILE):
         assert (out / name).read_bytes() == (LEROBOT06 / name).read_bytes(), name

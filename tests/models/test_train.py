@@ -1,5 +1,6 @@
 """The training step and loop: one compile, learning, bf16, data parallel, optimizer numerics, early stopping, logs."""
 
+import functools
 import json
 from pathlib import Path
 import sys
@@ -11,10 +12,10 @@ import optax
 import pytest
 
 from jaxact.features import CAMERA_TOP, CAMERA_WRIST
-from jaxact.models.bc import BCConfig, bc_init, bc_loss_fn
+from jaxact.models import bc
+from jaxact.models.bc import BCConfig
+from jaxact.models.normalize import with_norm_stats
 from jaxact.models.train import (
-    BatchSpec,
-    FakeLoader,
     TrainConfig,
     TrainConfigError,
     backbone_labels,
@@ -27,13 +28,22 @@ from jaxact.models.train import (
     make_train_step,
     read_metrics,
 )
+from jaxact.testing import BatchSpec, FakeLoader
 
 BC_TINY = BCConfig.tiny()
 SPEC = BatchSpec((CAMERA_TOP, CAMERA_WRIST), image_size=(32, 32), action_horizon=1)
 
 
+def bc_variables(config=BC_TINY, seed=0):
+    return with_norm_stats(bc.init(jax.random.key(seed), config), bc.dataset_norm_stats(SPEC.norm_stats(), config))
+
+
+def bc_loss_fn(config=BC_TINY):
+    return functools.partial(bc.loss, config=config)
+
+
 def counting_loss_fn(counter):
-    loss_fn = bc_loss_fn(BC_TINY, SPEC.norm_stats())
+    loss_fn = bc_loss_fn()
 
     def traced(variables, batch, rng, train):
         counter.append(train)  # runs only while jax traces
@@ -57,14 +67,14 @@ LINEAR_VARIABLES = {"params": {"w": jnp.zeros((6, 6), jnp.float32)}}
 
 
 def tiny_state(config, seed=0):
-    return create_train_state(bc_init(jax.random.key(seed), BC_TINY), make_optimizer(config), config.seed)
+    return create_train_state(bc_variables(seed=seed), make_optimizer(config), config.seed)
 
 
 def test_fit_compiles_the_train_and_eval_steps_once(tmp_path):
     traces = []
     config = TrainConfig.bc_study(batch_size=4, steps=12, eval_every=4, save_every=100, log_every=3)
     loader = FakeLoader(SPEC, 4, seed=0)
-    result = fit(config, counting_loss_fn(traces), bc_init(jax.random.key(0), BC_TINY), loader,
+    result = fit(config, counting_loss_fn(traces), bc_variables(), loader,
                  val_data=FakeLoader(SPEC, 4, seed=1, num_batches=2), run_dir=tmp_path, progress=False)
     assert result.step == 12
     assert traces.count(True) == 1 and traces.count(False) == 1
@@ -83,7 +93,7 @@ def test_fit_compiles_the_train_and_eval_steps_once(tmp_path):
 def test_loss_decreases_on_a_fixed_batch():
     config = TrainConfig(lr=3e-3, backbone_lr=3e-3, steps=1)
     traces = []
-    loss_fn = bc_loss_fn(BCConfig.tiny(dropout=0.0), SPEC.norm_stats())
+    loss_fn = bc_loss_fn(BCConfig.tiny(dropout=0.0))
     step = make_train_step(lambda *args: traces.append(1) or loss_fn(*args), make_optimizer(config))
     state = step.place_state(tiny_state(config))
     batch = SPEC.fake_batch(np.random.default_rng(0), 8)
@@ -98,7 +108,7 @@ def test_loss_decreases_on_a_fixed_batch():
 
 def test_bfloat16_compute_keeps_float32_master_params():
     seen = []
-    loss_fn = bc_loss_fn(BC_TINY, SPEC.norm_stats())
+    loss_fn = bc_loss_fn()
 
     def spying(variables, batch, rng, train):
         seen.append(jax.tree_util.tree_leaves(variables["params"])[0].dtype)
@@ -118,7 +128,7 @@ def test_bfloat16_compute_keeps_float32_master_params():
 def test_data_parallel_step_equals_the_single_device_step():
     assert jax.local_device_count() >= 2, "tests/conftest.py forces 2 host devices"
     config = TrainConfig(lr=1e-3, backbone_lr=1e-3)
-    loss_fn = bc_loss_fn(BC_TINY, SPEC.norm_stats())
+    loss_fn = bc_loss_fn()
     batch = SPEC.fake_batch(np.random.default_rng(0), 8)
     results = []
     for data_parallel in (False, True):
@@ -222,9 +232,11 @@ def test_frozen_constants_are_never_updated():
 
 
 def test_early_stopping_triggers_after_patience_evaluations(tmp_path):
-    # lr = 0: the validation MAE never improves after the first evaluation, so patience 2 stops at the 3rd.
-    config = TrainConfig.bc_study(batch_size=4, steps=1000, lr=0.0, backbone_lr=0.0, eval_every=2,
-                                  save_every=1000, early_stopping_patience=2, log_every=2)
+    # A tiny lr and a min_delta of 1 (raw units): the validation MAE never improves by more after the first
+    # evaluation, so patience 2 stops at the 3rd.
+    config = TrainConfig.bc_study(batch_size=4, steps=1000, lr=1e-12, backbone_lr=1e-12, eval_every=2,
+                                  save_every=1000, early_stopping_patience=2, early_stopping_min_delta=1.0,
+                                  log_every=2)
     result = fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4),
                  val_data=FakeLoader(SPEC, 4, seed=5, num_batches=1), run_dir=tmp_path, progress=False)
     assert result.stopped_early and result.step == 6
@@ -232,6 +244,23 @@ def test_early_stopping_triggers_after_patience_evaluations(tmp_path):
     assert result.checkpointer.best_step() == 2  # the best checkpoint is kept beside the latest ones
     val = [r for r in read_metrics(tmp_path / "metrics.jsonl") if r["split"] == "val"]
     assert [r["step"] for r in val] == [2, 4, 6]
+
+
+def test_should_stop_checkpoints_that_step_and_resume_ends_where_the_straight_run_did(tmp_path):
+    # A time budget: should_stop(step) -> True at step 3 checkpoints step 3 (not a save step) and returns.
+    config = TrainConfig.bc_study(batch_size=4, steps=6, log_every=1, save_every=100, eval_every=100,
+                                  early_stopping_patience=None)
+    straight = fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4), run_dir=tmp_path / "straight",
+                   progress=False)
+    stopped = fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4), run_dir=tmp_path / "budget",
+                  progress=False, should_stop=lambda step: step == 3)
+    assert stopped.step == 3 and stopped.checkpointer.latest_step() == 3
+    resumed = fit(config, linear_loss_fn, LINEAR_VARIABLES, FakeLoader(SPEC, 4), run_dir=tmp_path / "budget",
+                  progress=False, resume=True)
+    assert resumed.step == 6
+    np.testing.assert_array_equal(np.asarray(resumed.state.params["w"]), np.asarray(straight.state.params["w"]))
+    losses = lambda run: [r["loss"] for r in read_metrics(tmp_path / run / "metrics.jsonl") if r["split"] == "train"]
+    assert losses("budget") == losses("straight")
 
 
 def test_progress_bar_reports_rate_and_eta(tmp_path, capsys):
@@ -251,9 +280,63 @@ def test_requested_logger_that_is_not_installed_is_a_clear_error(tmp_path, monke
         TrainConfig(report_to=("mlflow",))
 
 
+class _PoisonedLoader(FakeLoader):
+    """A FakeLoader whose batch ``bad`` (0-based) holds NaN states: a corrupt sample injected at one step."""
+
+    def __init__(self, spec, batch_size, bad):
+        super().__init__(spec, batch_size, seed=0)
+        self.bad = bad
+
+    def batch(self, index):
+        batch = super().batch(index)
+        if index == self.bad:
+            batch["observation.state"] = np.full_like(batch["observation.state"], np.nan)
+        return batch
+
+
+@pytest.mark.parametrize("bad_step", [1, 2, 3, 5])
+def test_a_run_whose_loss_goes_non_finite_stops_and_keeps_only_finite_checkpoints(tmp_path, bad_step):
+    # Checks at the log (every 3) and save (every 2) points the loop syncs at anyway; the NaN comes at every phase.
+    from jaxact.models.checkpoint import Checkpointer
+    from jaxact.models.train import TrainingDivergedError
+
+    config = TrainConfig.bc_study(batch_size=4, steps=6, log_every=3, save_every=2, eval_every=100,
+                                  early_stopping_patience=None)
+    with pytest.raises(TrainingDivergedError, match=rf"step {bad_step}: the loss or the gradients are not finite"):
+        fit(config, linear_loss_fn, LINEAR_VARIABLES, _PoisonedLoader(SPEC, 4, bad=bad_step - 1), run_dir=tmp_path,
+            progress=False)
+    checkpointer = Checkpointer(tmp_path / "checkpoints", keep=config.keep_checkpoints)
+    steps = checkpointer.all_steps()
+    assert steps == [s for s in (2, 4) if s < bad_step][-config.keep_checkpoints:]
+    template = create_train_state(LINEAR_VARIABLES, make_optimizer(config), config.seed)
+    for step in steps:
+        state, _, _ = checkpointer.restore(template, step=step)
+        assert all(np.isfinite(leaf).all() for leaf in jax.tree_util.tree_leaves(jax.device_get(state.params)))
+    checkpointer.close()
+    assert not (tmp_path / "loss.png").exists()  # the run did not finish
+
+
+def test_a_diverging_pipeline_run_exports_no_policy(tmp_path):
+    # `jaxact train ... --lr 1e8`: BC's loss is NaN from step 2. The run stops with the error; the step-1
+    # checkpoint stays; no policy folder is written.
+    from jaxact.models.pipeline import train_policy
+    from jaxact.models.train import TrainingDivergedError
+
+    config = TrainConfig.bc_study(steps=4, batch_size=2, log_every=4, save_every=1, eval_every=100, lr=1e8,
+                                  backbone_lr=1e8, early_stopping_patience=None)
+    with pytest.raises(TrainingDivergedError, match="lower TrainConfig.lr"):
+        train_policy(DATASET, tmp_path, model_type="bc", model_overrides=dict(backbone="tiny", hidden_dims=(16,)),
+                     train_config=config, split=(3, 0, 0), image_size=(32, 32), progress=False)
+    assert not (tmp_path / "policy").exists()
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
+
+
 def test_bad_settings_name_the_field():
     with pytest.raises(TrainConfigError, match="TrainConfig.batch_size"):
         TrainConfig(batch_size=0)
+    for field, value in (("lr", 0.0), ("backbone_lr", 0.0), ("lr", float("nan")), ("lr", float("inf"))):
+        with pytest.raises(TrainConfigError, match=rf"TrainConfig.{field} must be a finite number > 0"):
+            TrainConfig(**{field: value})
     with pytest.raises(TrainConfigError, match="compute_dtype"):
         TrainConfig(compute_dtype="float16")
     with pytest.raises(TrainConfigError, match="optimizer"):
