@@ -274,11 +274,9 @@ def _jsonable(value):
 
 def write_json(path: Path, data: Any) -> Path:
     """Write JSON atomically (a temporary file beside it, then a rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(data), indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    from jaxact import files
+
+    return files.atomic_write_text(path, json.dumps(_jsonable(data), indent=2) + "\n")
 
 
 def read_json(path: Path) -> Any:
@@ -983,10 +981,9 @@ def write_docs(results: Mapping[str, Any], out_dir: Path, page: Path, *, command
             shutil.copy2(out_dir / video, assets / _video_asset_name(video))
     section = results_section(results, command=command, assets="study")
     text = replace_section(page.read_text(), DOCS_SECTION, section)
-    tmp = page.with_name(page.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, page)
-    return page
+    from jaxact import files
+
+    return files.atomic_write_text(page, text)
 
 
 # The parts of a run folder a bundle leaves out: the data, the models and their caches.
@@ -1011,13 +1008,14 @@ def write_bundle(out_dir: Path, bundle: Path, results: Mapping[str, Any]) -> Pat
             continue
         if path.suffix in _BUNDLE_SUFFIXES or str(relative) in videos:
             members.append(relative)
-    bundle.parent.mkdir(parents=True, exist_ok=True)
-    tmp = bundle.with_name(bundle.name + ".tmp")
-    with tarfile.open(tmp, "w:gz") as archive:
-        for relative in members:
-            archive.add(out_dir / relative, arcname=str(relative))
-    os.replace(tmp, bundle)
-    return bundle
+    from jaxact import files
+
+    def pack(tmp: Path) -> None:
+        with tarfile.open(tmp, "w:gz") as archive:
+            for relative in members:
+                archive.add(out_dir / relative, arcname=str(relative))
+
+    return files.atomic_write(bundle, pack)
 
 
 # ------------------------------------------------------------------------------------------------------ CLI

@@ -27,6 +27,7 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from jaxact.files import atomic_write_text
 import numpy as np
 
 # ------------------------------------------------------------------------------------------------ joints, motors
@@ -246,11 +247,7 @@ def save_calibration(path: str | os.PathLike, calibration: Mapping[str, MotorCal
     beside the target, then a rename, so an existing calibration is never left half-written."""
     path = Path(path)
     text = calibration_to_json(check_calibration(calibration, where=str(path), joint_names=list(calibration)))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, text)
 
 
 # ------------------------------------------------------------------------------------------- normalisation

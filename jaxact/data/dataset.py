@@ -51,7 +51,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from jaxact.data import files, layout
+from jaxact import files
+from jaxact.data import layout
 from jaxact.data.errors import DatasetError, DatasetWarning
 from jaxact.data.layout import DEFAULT_DATA_PATH, DEFAULT_VIDEO_PATH, SUPPORTED_VERSIONS
 from jaxact.data.stats import StatsError, aggregate_stats, check_finite_stats, stats_from_json

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxact.data.errors import DatasetError
-from jaxact.data.files import atomic_write_json
+from jaxact.files import atomic_write_json
 
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 QUANTILE_KEYS = tuple(f"q{int(q * 100):02d}" for q in QUANTILES)

@@ -22,7 +22,7 @@ a copy of the camera's current mp4 by a packet copy whose offset is the exact ti
 ``tasks.parquet``, ``stats.json`` and ``info.json`` under temporary names beside their targets (the paths come
 from :mod:`jaxact.data.layout`, the encoder from :mod:`jaxact.data.video`).
 
-Only when all of them are complete does a :class:`jaxact.data.files.FileTransaction` commit them: it hard-links
+Only when all of them are complete does a :class:`jaxact.files.FileTransaction` commit them: it hard-links
 every file it replaces into ``root/.staging/save/``, writes its journal there, then renames the new files into
 place, ``info.json`` last, and drops the journal. The rename of ``info.json`` is the commit point, for readers too:
 :func:`jaxact.data.open_dataset` (like LeRobot, which takes ``total_episodes`` / ``total_frames`` from it) reads the
@@ -71,7 +71,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from jaxact.data import files
+from jaxact import files
 from jaxact.data import layout
 from jaxact.data import stats as stats_lib
 from jaxact.data.errors import DatasetError

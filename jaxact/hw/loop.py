@@ -48,6 +48,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from jaxact.features import IMAGE_PREFIX, OBS_STATE
+from jaxact.files import atomic_write
 from jaxact.hw.camera import Camera
 
 __all__ = [
@@ -180,15 +181,13 @@ class TickLog:
 
     def write(self, path: str | os.PathLike) -> Path:
         """The rows as JSON lines, then a last line ``{"summary": ...}``; written to a temporary name, renamed."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        with open(tmp, "w") as handle:
-            for row in self.rows:
-                handle.write(json.dumps(row, default=_json_value) + "\n")
-            handle.write(json.dumps({"summary": self.summary()}, default=_json_value) + "\n")
-        os.replace(tmp, path)
-        return path
+        def write_lines(tmp: Path) -> None:
+            with open(tmp, "w") as handle:
+                for row in self.rows:
+                    handle.write(json.dumps(row, default=_json_value) + "\n")
+                handle.write(json.dumps({"summary": self.summary()}, default=_json_value) + "\n")
+
+        return atomic_write(path, write_lines)
 
 
 def _json_value(value):

@@ -43,6 +43,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers
 
+from jaxact.files import atomic_write_text
+
 __all__ = ["Checkpointer", "CheckpointError", "CorruptCheckpointError", "FILES_MANIFEST"]
 
 ITEMS = ("state", "loader", "meta")
@@ -240,9 +242,8 @@ class Checkpointer:
             step_dir = self.step_dir(step)
             if not step_dir.is_dir() or (step_dir / FILES_MANIFEST).exists():
                 continue  # removed by the retention policy already
-            tmp = step_dir / (FILES_MANIFEST + ".tmp")
-            tmp.write_text(json.dumps({"format": 1, "files": _step_files(step_dir)}, indent=1) + "\n")
-            os.replace(tmp, step_dir / FILES_MANIFEST)
+            atomic_write_text(step_dir / FILES_MANIFEST,
+                                    json.dumps({"format": 1, "files": _step_files(step_dir)}, indent=1) + "\n")
 
     # ---- integrity ----
     def verify(self, step: int) -> bool:

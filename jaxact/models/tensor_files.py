@@ -33,6 +33,8 @@ import numpy as np
 from safetensors import SafetensorError, safe_open
 from safetensors.numpy import save_file
 
+from jaxact.files import atomic_write
+
 __all__ = [
     "TensorFileError",
     "check_no_nan",
@@ -121,13 +123,11 @@ def write_safetensors(
         if (array.dtype.kind not in _WRITABLE_KINDS or array.dtype.itemsize > 8) and array.dtype != BFLOAT16:
             raise TensorFileError(f"{path}: cannot write tensor {name!r} of dtype {array.dtype} to safetensors")
         arrays[str(name)] = array
-    tmp = path.with_name(path.name + ".tmp")
     try:
-        save_file(arrays, tmp, metadata={str(k): str(v) for k, v in metadata.items()} if metadata else None)
+        atomic_write(path, lambda tmp: save_file(
+            arrays, tmp, metadata={str(k): str(v) for k, v in metadata.items()} if metadata else None))
     except (SafetensorError, ValueError, TypeError) as err:
-        tmp.unlink(missing_ok=True)
         raise TensorFileError(f"{path}: cannot write safetensors ({err})") from None
-    os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------------------------------- torch .pth

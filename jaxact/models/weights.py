@@ -23,11 +23,12 @@ import dataclasses
 import hashlib
 import os
 import re
-import tempfile
 import urllib.error
 import urllib.parse
 import urllib.request
 from pathlib import Path
+
+from jaxact import files
 
 __all__ = ["WeightsError", "WeightsFile", "IMAGENET_RESNET18", "NAMED_WEIGHTS", "CACHE_ENV", "weights_cache_dir",
            "hash_prefix_from_name", "sha256_of", "download_weights", "resolve_backbone_weights"]
@@ -127,13 +128,12 @@ def download_weights(url: str, *, sha256: str | None = None, cache_dir: str | os
             raise WeightsError(f"{target}: the cached copy of {url} has SHA-256 {actual}, expected {expected}; "
                                f"delete it to download it again")
         return target
-    directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=directory)
-    tmp = Path(tmp_name)
-    try:
+    received = 0
+
+    def download(tmp: Path) -> None:  # streamed into a temporary file in the cache while it is hashed
+        nonlocal received
         digest = hashlib.sha256()
-        received = 0
-        with os.fdopen(fd, "wb") as out:
+        with open(tmp, "wb") as out:
             try:
                 with urllib.request.urlopen(url, timeout=60) as response:  # noqa: S310 (http/https/file by design)
                     total = response.headers.get("Content-Length")
@@ -147,17 +147,14 @@ def download_weights(url: str, *, sha256: str | None = None, cache_dir: str | os
             except (urllib.error.URLError, OSError, ValueError) as err:
                 raise WeightsError(f"{url}: download failed ({err}); without network, put the file at {target} "
                                    f"or pass its local path") from err
-            out.flush()
-            os.fsync(out.fileno())
         if progress and received:
             print(flush=True)
         actual = digest.hexdigest()
         if not _check(actual, expected):
             raise WeightsError(f"{url}: downloaded {received} bytes with SHA-256 {actual}, expected {expected}; "
                                f"nothing was cached")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
+
+    files.replace(files.write_new(target, download), target)  # renamed into place only when the hash matches
     return target
 
 

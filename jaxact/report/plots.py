@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxact.files import atomic_write
 from jaxact.so101 import JOINT_NAMES
 
 __all__ = ["ReportError", "act_loss_figure", "bc_curves_figure", "trajectory_figure", "joint_error_figure",
@@ -54,15 +55,11 @@ def _save(figure, png_path: str | os.PathLike, rect: tuple[float, float, float, 
     if png_path.suffix.lower() != ".png":
         plt.close(figure)
         raise ReportError(f"{png_path}: figures are written as PNG; give a path ending in .png")
-    png_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = png_path.with_name(png_path.name + ".tmp.png")
     try:
         figure.tight_layout(rect=rect)
-        figure.savefig(tmp, dpi=_DPI)
-        os.replace(tmp, png_path)
+        atomic_write(png_path, lambda tmp: figure.savefig(tmp, dpi=_DPI, format="png"))
     finally:
         plt.close(figure)
-        tmp.unlink(missing_ok=True)
     return png_path
 
 

@@ -2,7 +2,7 @@
 
     python crash_driver.py SCENARIO OUT_DIR [OLD_DATASET]
 
-Every change the writer makes to the disk goes through ``jaxact.data.files`` (``write_new``, ``replace``,
+Every change the writer makes to the disk goes through ``jaxact.files`` (``write_new``, ``replace``,
 ``link``, ``remove``, ``remove_tree``). A point is the moment before one of those calls, or the middle of a
 ``write_new`` (its temporary file cut to half its bytes, as a process dying mid-write leaves it). The driver
 first runs the scenario in a child that only counts the points of the last save (``OUT_DIR/reference`` is then
@@ -87,8 +87,8 @@ def run(scenario: str, root: Path, old_dataset: Path | None, arm, before: Path |
 
 
 def install_points(root: Path, die_at: int | None, labels: list[str]):
-    """Wrap the file operations of jaxact.data.files: count each point, die at ``die_at``."""
-    from jaxact.data import files
+    """Wrap the file operations of jaxact.files: count each point, die at ``die_at``."""
+    from jaxact import files
 
     armed = {"on": False}
 

@@ -1,7 +1,7 @@
 """A process death at every file operation of save_episode loses nothing that was saved.
 
 crash_driver.py runs each scenario in child processes: one that counts the points of the last save (before every
-write, rename, hard link and deletion of ``jaxact.data.files``, and in the middle of every write), then one per
+write, rename, hard link and deletion of ``jaxact.files``, and in the middle of every write), then one per
 point k that dies there (``os._exit``). For every k this test checks, in the folder the dead child left:
 
 1. ``open_dataset`` reads it at once, without a repair: the episodes saved before read back identical (values,
@@ -32,7 +32,8 @@ import pytest
 
 import crash_driver as driver
 import jaxact
-from jaxact.data import DatasetError, DatasetWarning, DatasetWriter, files, open_dataset
+from jaxact import files
+from jaxact.data import DatasetError, DatasetWarning, DatasetWriter, open_dataset
 
 CAMERA = "observation.images.cam"
 REPO = Path(jaxact.__file__).resolve().parents[1]

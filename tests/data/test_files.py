@@ -1,4 +1,4 @@
-"""jaxact.data.files: atomic writes of one file and FileTransaction (its crash behaviour: test_crash_safety.py)."""
+"""jaxact.files: atomic writes of one file and FileTransaction (its crash behaviour: test_crash_safety.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import stat
 
 import pytest
 
-from jaxact.data import files
+from jaxact import files
 
 
 def test_atomic_writes_replace_the_whole_file_and_leave_no_temporary_file(tmp_path):

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxact.data import DatasetError, DatasetWriter, open_dataset, so101_features
-from jaxact.data import files
+from jaxact import files
 from jaxact.data import writer as writer_module
 from jaxact.features import SO101_MOTOR_FEATURE_NAMES
 
