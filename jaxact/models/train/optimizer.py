@@ -23,7 +23,7 @@ def global_norm(tree) -> jax.Array:
     optax reduces every leaf on its own: on a GPU that is one small kernel per leaf (ACT has 193 parameter leaves,
     about 0.6 ms of a bf16 train step on an H200, measured). Here the leaves are raveled and concatenated in
     groups of 32, so XLA emits one fused reduction per group. (Reducing the large leaves alone instead, without
-    copying them, was 0.16 ms slower a step on an H100: docs/benchmarks.md, run 11.)
+    copying them, was 0.16 ms slower a step on an H100.)
     """
     leaves = [jnp.ravel(leaf).astype(jnp.float32) for leaf in jax.tree_util.tree_leaves(tree)]
     if not leaves:
