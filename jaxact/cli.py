@@ -78,9 +78,12 @@ def parse_assignments(items: Sequence[str], what: str) -> dict[str, Any]:
 
 
 def format_rate_table(results: Mapping[str, Any]) -> str:
-    """Rows policy x (pick, place, full): rate and Wilson 95% interval, from ``{name: EvalResult}``."""
+    """Rows policy x (pick, place, full): rate and Wilson 95% interval, from ``{name: EvalResult}``; then the
+    actions the env could not take as given, over all episodes: non-finite ones (held) and out-of-range ones
+    (clipped)."""
     name_width = max(8, *(len(n) for n in results))
-    header = f"{'policy':<{name_width}}  {'episodes':>8}  " + "  ".join(f"{s + ' (95% CI)':>24}" for s in SUBTASKS)
+    header = (f"{'policy':<{name_width}}  {'episodes':>8}  " + "  ".join(f"{s + ' (95% CI)':>24}" for s in SUBTASKS)
+              + f"  {'non-finite':>10}  {'clipped':>8}")
     lines = [header, "-" * len(header)]
     for name, result in results.items():
         cells = []
@@ -88,7 +91,9 @@ def format_rate_table(results: Mapping[str, Any]) -> str:
             entry = result[subtask]
             lo, hi = entry["ci95"]
             cells.append(f"{100 * entry['rate']:5.1f}% [{100 * lo:5.1f}, {100 * hi:5.1f}]".rjust(24))
-        lines.append(f"{name:<{name_width}}  {result['pick']['episodes']:>8}  " + "  ".join(cells))
+        counts = [result["summary"].get(key, "-") for key in ("nonfinite_actions", "clipped_actions")]
+        lines.append(f"{name:<{name_width}}  {result['pick']['episodes']:>8}  " + "  ".join(cells)
+                     + f"  {counts[0]:>10}  {counts[1]:>8}")
     return "\n".join(lines)
 
 
@@ -176,9 +181,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from jaxact.sim import EnvConfig, ScriptedExpert, evaluate
 
-    base = EnvConfig(control_hz=args.control_hz, episode_steps=args.episode_steps)
     if args.policy == EXPERT:
-        policy = ScriptedExpert(control_hz=args.control_hz)
+        base = EnvConfig(episode_steps=args.episode_steps)
+        if args.control_hz is not None:
+            base = dataclasses.replace(base, control_hz=args.control_hz)
+        policy = ScriptedExpert(control_hz=base.control_hz)
         env = env_config_for_policy(policy, base, args.image_size)
         if not (args.out and args.videos):
             env = dataclasses.replace(env, render=False)  # the expert reads the simulator truth, not images
@@ -187,6 +194,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         from jaxact.models.policy import Execution
 
         policy = load_policy(args.policy)
+        # Default: the rate the policy was trained at (its dataset's fps), else the env's default.
+        control_hz = args.control_hz if args.control_hz is not None else policy.control_hz
+        base = EnvConfig(episode_steps=args.episode_steps)
+        if control_hz is not None:
+            base = dataclasses.replace(base, control_hz=control_hz)
         if args.n_action_steps is not None or args.temporal_ensemble_coeff is not None or args.ema_alpha is not None:
             saved, ensemble = policy.execution, args.temporal_ensemble_coeff
             policy = policy.with_execution(Execution(
@@ -196,7 +208,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         env = env_config_for_policy(policy, base, args.image_size)
     result = evaluate(policy, condition=args.condition, num_episodes=args.episodes, seed=args.seed,
                       batch_size=args.batch_size, env_config=env, out_dir=args.out, num_videos=args.videos,
-                      verbose=not args.quiet)
+                      allow_control_hz_mismatch=args.allow_control_hz_mismatch, verbose=not args.quiet)
     if args.table:
         print(result.table())
     print(format_rate_table({args.policy: result}))
@@ -310,8 +322,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--batch-size", type=int, default=None, help="worlds per rollout (default min(64, episodes))")
     evaluate.add_argument("--episode-steps", type=int, default=env_defaults.episode_steps,
                           help="control steps per episode")
-    evaluate.add_argument("--control-hz", type=float, default=env_defaults.control_hz,
-                          help="control rate in Hz (must match the training data)")
+    evaluate.add_argument("--control-hz", type=float, default=None,
+                          help="control rate in Hz (default: the rate the policy was trained at, its dataset's fps; "
+                               f"the expert and policies that do not record one: {env_defaults.control_hz:g})")
+    evaluate.add_argument("--allow-control-hz-mismatch", action="store_true",
+                          help="evaluate at a --control-hz other than the policy's training rate (refused otherwise)")
     evaluate.add_argument("--image-size", type=parse_size, default=None,
                           help=f"camera HEIGHTxWIDTH pixels (default: ACT's training size, else {default_size})")
     evaluate.add_argument("--n-action-steps", type=int, default=None, help="override the policy's actions per chunk")

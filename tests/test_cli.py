@@ -227,6 +227,9 @@ def test_eval_subcommand_loads_the_saved_run_and_renders_at_its_training_size(qu
     assert kwargs["env_config"].render
     assert (kwargs["condition"], kwargs["num_episodes"], kwargs["batch_size"], kwargs["seed"]) == ("lighting", 3, 3, 7)
     assert kwargs["out_dir"] == tmp_path
+    # at the rate the policy was trained at, the dataset's fps (no --control-hz given)
+    assert policy.control_hz == 10.0 and kwargs["env_config"].control_hz == 10.0
+    assert kwargs["allow_control_hz_mismatch"] is False
     printed = capsys.readouterr().out
     assert "(95% CI)" in printed and f"wrote {tmp_path / 'summary.json'}" in printed
 

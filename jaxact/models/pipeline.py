@@ -127,7 +127,9 @@ def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, mode
     run_dir = Path(run_dir)
     if train_config is None:
         train_config = registry.train_preset(model_type)()
-    config = model_config_for(open_dataset(dataset), model_type, model_overrides, image_size, backbone_weights)
+    source_dataset = open_dataset(dataset)
+    control_hz = float(source_dataset.fps)  # the policy acts at the rate of the frames it learned from
+    config = model_config_for(source_dataset, model_type, model_overrides, image_size, backbone_weights)
     config = _training_kernels(module, config, train_config, run_dir, resume, make_mesh(train_config.data_parallel))
     ds, episodes, train_loader, val_loader = dataset_loaders(
         dataset, batch_size=train_config.batch_size, action_horizon=config.chunk_size, image_size=image_size,
@@ -138,14 +140,14 @@ def train_policy(dataset: str | os.PathLike, run_dir: str | os.PathLike, *, mode
                                     norm_stats)
         result = fit(train_config, functools.partial(module.loss, config=config), variables, train_loader,
                      run_dir=run_dir, val_data=val_loader, norm_stats=norm_stats, model_type=model_type,
-                     model_config=config, resume=resume, progress=progress)
+                     model_config=config, resume=resume, control_hz=control_hz, progress=progress)
     finally:
         train_loader.close()
         if val_loader is not None:
             val_loader.close()
     best = result.best_variables()
     result.checkpointer.close()
-    policy = build_policy(model_type, config, best, norm_stats)
+    policy = build_policy(model_type, config, best, norm_stats, control_hz=control_hz)
     policy_dir = _save_policy(policy, run_dir / POLICY_DIR)
     (run_dir / "split.json").write_text(json.dumps({k: v.tolist() for k, v in episodes.items()}, indent=2) + "\n")
     return TrainedPolicy(policy=policy, policy_dir=policy_dir, run_dir=run_dir, fit=result, split=episodes,
@@ -237,7 +239,9 @@ def policy_from_checkpoint(run_dir: str | os.PathLike, step: int | None = None,
                 raise err from None
     finally:
         checkpointer.close()
-    return build_policy(model_type, config, jax.device_get(state.variables()), norm_stats, execution)
+    control_hz = run_config.get("control_hz")  # None for runs made before the rate was recorded
+    return build_policy(model_type, config, jax.device_get(state.variables()), norm_stats, execution,
+                        control_hz=control_hz)
 
 
 def load_policy(path: str | os.PathLike, execution: Execution | None = None) -> Policy:

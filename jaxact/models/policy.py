@@ -397,6 +397,8 @@ class Policy(PolicyBase):
     spec: the observation keys and widths and the chunk length T.
     execution: queue / temporal ensembling / EMA (see ``Execution``).
     model_type, model_config, norm_stats: what ``save`` writes and ``load`` rebuilds from (optional otherwise).
+    control_hz: the rate the policy was trained at, in Hz (a dataset's fps; None: unknown, any rate). Saved
+        with the policy; ``jaxact.sim.evaluate`` refuses another rate unless told otherwise.
     ``policy.program`` (:class:`PolicyProgram`) is everything but the parameters.
     """
 
@@ -410,6 +412,7 @@ class Policy(PolicyBase):
         model_type: str | None = None,
         model_config: Any = None,
         norm_stats: Mapping[str, Mapping[str, Any]] | None = None,
+        control_hz: float | None = None,
     ):
         if not isinstance(spec, PolicySpec):
             raise PolicyError(f"Policy: spec must be a PolicySpec, got {type(spec).__name__}")
@@ -424,6 +427,10 @@ class Policy(PolicyBase):
         self.model_type = model_type
         self.model_config = model_config
         self.norm_stats = norm_stats
+        if control_hz is not None and not (isinstance(control_hz, (int, float)) and np.isfinite(control_hz)
+                                           and control_hz > 0):
+            raise PolicyError(f"Policy: control_hz must be a positive number of Hz or None, got {control_hz!r}")
+        self.control_hz = None if control_hz is None else float(control_hz)
         self._jit_chunk = jax.jit(self._program.chunk)
 
     @property
@@ -487,6 +494,7 @@ class Policy(PolicyBase):
             model_type=self.model_type,
             model_config=self.model_config,
             norm_stats=self.norm_stats,
+            control_hz=self.control_hz,
         )
 
     # ---- files ----
@@ -512,6 +520,7 @@ class Policy(PolicyBase):
             "model_config": config_dict,
             "spec": dataclasses.asdict(self.spec),
             "execution": dataclasses.asdict(self.execution),
+            "control_hz": self.control_hz,
         }
         host_params = jax.tree_util.tree_map(np.asarray, self.params)
         tmp = directory / (PARAMS_FILE + ".tmp")
@@ -552,7 +561,10 @@ class Policy(PolicyBase):
         norm_stats = load_norm_stats(directory / NORM_STATS_FILE)
         if execution is None:
             execution = dataclass_from_dict(Execution, meta["execution"], source=str(config_path))
-        policy = registry.build_policy(model_type, config, params, norm_stats, execution)
+        control_hz = meta.get("control_hz")  # absent from policies saved before the rate was recorded
+        if control_hz is not None and not (isinstance(control_hz, (int, float)) and control_hz > 0):
+            raise PolicyError(f"{config_path}: control_hz must be a positive number of Hz or null, got {control_hz!r}")
+        policy = registry.build_policy(model_type, config, params, norm_stats, execution, control_hz=control_hz)
         saved_spec = dataclass_from_dict(PolicySpec, meta["spec"], source=str(config_path))
         if policy.spec != saved_spec:
             raise PolicyError(f"{config_path}: spec {saved_spec} does not match the rebuilt model's {policy.spec}")

@@ -139,13 +139,14 @@ def init_variables(model_type: str, config, seed: int, backbone_weights: str | o
 
 
 def build_policy(model_type: str, config, variables: Mapping[str, Any], norm_stats: Mapping[str, Mapping[str, Any]],
-                 execution: Execution | None = None) -> Policy:
+                 execution: Execution | None = None, *, control_hz: float | None = None) -> Policy:
     """A ``Policy`` of a model: ``variables`` (``{"params", "constants"?}``; any ``"norm_stats"`` in them is
     replaced by ``norm_stats``' mean/std), the statistics it normalises with (all of them are kept for saving) and
-    its execution mode (default: the model's). The config's "auto" kernels are resolved for this process's first
+    its execution mode (default: the model's), the rate it was trained at (``control_hz``, the dataset's fps;
+    None: unknown). The config's "auto" kernels are resolved for this process's first
     device; a saved choice this backend cannot run falls back to XLA with a warning."""
     module = model_module(model_type)
     config = module.resolve_kernels(config, strict=False)
     return Policy(ModelChunk(model_type, config), with_norm_stats(variables, norm_stats), policy_spec(config),
                   execution if execution is not None else module.execution(config), model_type=model_type,
-                  model_config=config, norm_stats=host_stats(norm_stats))
+                  model_config=config, norm_stats=host_stats(norm_stats), control_hz=control_hz)

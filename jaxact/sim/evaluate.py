@@ -34,6 +34,7 @@ import json
 import math
 import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -121,7 +122,7 @@ class EvalResult:
     def table(self) -> str:
         """The per-episode table as aligned text (one row per episode)."""
         columns = ("episode_index", "pick", "place", "full", "pick_step", "place_step", "home_step",
-                   "cube_x_m", "cube_y_m", "bowl_x_m", "bowl_y_m")
+                   "cube_x_m", "cube_y_m", "bowl_x_m", "bowl_y_m", "nonfinite_actions", "clipped_actions")
         lines = [" ".join(f"{c:>13}" for c in columns)]
         for row in self.episodes:
             lines.append(" ".join(f"{_fmt(row[c]):>13}" for c in columns))
@@ -156,6 +157,26 @@ def world_mesh(devices=None) -> Mesh:
 def padded_batch_size(batch_size: int, num_devices: int) -> int:
     """``batch_size`` rounded up to a multiple of ``num_devices`` (the extra worlds are dummies, dropped)."""
     return -(-batch_size // num_devices) * num_devices
+
+
+class ActionShapeError(ValueError):
+    """A policy's step returned actions of another shape than the env's (B, 6)."""
+
+
+def action_faults(actions: np.ndarray) -> dict[str, np.ndarray]:
+    """Per episode, the control steps whose action the env could not take as given: ``actions`` (T, B, 6) in
+    LeRobot units -> ``nonfinite_actions`` (B,) steps with a NaN / inf joint (the env holds that joint's previous
+    goal) and ``clipped_actions`` (B,) steps with a finite joint outside its range (the env clips it)."""
+    actions = np.asarray(actions, np.float32)
+    finite = np.isfinite(actions)
+    goal_rad = so101.lerobot_to_radians(np.where(finite, actions, np.float32(0)))  # as env.step converts
+    outside = finite & ((goal_rad < so101.JOINT_LOWER_RAD) | (goal_rad > so101.JOINT_UPPER_RAD))
+    return {"nonfinite_actions": (~finite).any(-1).sum(0), "clipped_actions": outside.any(-1).sum(0)}
+
+
+def _policy_name(policy) -> str:
+    model_type = getattr(policy, "model_type", None)
+    return type(policy).__name__ + (f" ({model_type})" if model_type else "")
 
 
 @functools.lru_cache(maxsize=8)
@@ -222,6 +243,11 @@ def _compiled_rollout(config: EnvConfig, program, batch_size: int, num_steps: in
         def body(carry, _):
             state, policy_state = carry
             action, policy_state = program.step(params, policy_state, visible(state.obs))
+            expected = (batch_size, so101.NUM_JOINTS)
+            if tuple(jnp.shape(action)) != expected:  # static: raised while tracing, before the env sees it
+                raise ActionShapeError(f"its step returned actions of shape {tuple(jnp.shape(action))}; the "
+                                       f"SO-101 env takes {expected} (batch, {so101.NUM_JOINTS} joints in LeRobot "
+                                       "units)")
             seen = record(state)
             state = on_worlds(batched_step(state, on_worlds(action)))
             out = {"picked": state.picked, "placed": state.placed, "returned_home": state.returned_home,
@@ -252,7 +278,7 @@ def _first_step(flags: np.ndarray) -> int | None:
 def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50, seed: int = 0,
              batch_size: int | None = None, *, params: Any = None, env_config: EnvConfig | None = None,
              num_steps: int | None = None, out_dir: str | os.PathLike | None = None, num_videos: int = 2,
-             devices=None, verbose: bool = False) -> EvalResult:
+             devices=None, allow_control_hz_mismatch: bool = False, verbose: bool = False) -> EvalResult:
     """Roll ``policy`` (a ``PolicyProtocol``) out for ``num_episodes`` episodes of ``condition``; return rates, CIs
     and the table.
 
@@ -263,7 +289,10 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
     ``out_dir``, written as mp4s (top and wrist side by side, PyAV/libx264). out_dir: if given, also writes
     ``summary.json`` and ``episodes.csv``. devices: where each batch's worlds run, split evenly (None: all
     local devices; an int n: the first n; or a sequence of devices); a batch is padded with dropped dummy worlds
-    to a multiple of the device count.
+    to a multiple of the device count. allow_control_hz_mismatch: run a policy whose ``control_hz`` (the rate it
+    was trained at) differs from the env's (default: a ValueError; its actions are spaced for its own rate).
+    Each episode row counts ``nonfinite_actions`` and ``clipped_actions`` (control steps the env held or clipped;
+    ``action_faults``), and the summary their totals.
     """
     if not isinstance(num_episodes, int) or num_episodes < 1:
         raise ValueError(f"evaluate: num_episodes must be an int >= 1, got {num_episodes!r}")
@@ -282,9 +311,13 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
         raise ValueError(f"evaluate: num_steps must be >= 1, got {num_steps}")
     params = policy.params if params is None else params
     policy_hz = policy.control_hz
-    if policy_hz is not None and float(policy_hz) != float(config.control_hz):
-        raise ValueError(f"evaluate: policy.control_hz={policy_hz} differs from the env's control_hz="
-                         f"{config.control_hz}")
+    if policy_hz is not None and not math.isclose(float(policy_hz), float(config.control_hz)):
+        message = (f"evaluate: policy {_policy_name(policy)} was trained at control_hz={policy_hz:g} but the env "
+                   f"runs at control_hz={config.control_hz:g}")
+        if not allow_control_hz_mismatch:
+            raise ValueError(f"{message}; evaluate at its rate, or pass allow_control_hz_mismatch=True "
+                             "(the CLI's --allow-control-hz-mismatch) to run it anyway")
+        warnings.warn(f"{message}: its actions are spaced for {policy_hz:g} Hz", stacklevel=2)
     num_videos = max(0, min(int(num_videos), num_episodes, batch_size)) if config.render else 0
 
     mesh = world_mesh(devices)
@@ -304,7 +337,11 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
         batch_keys = keys[b * batch_size:(b + 1) * batch_size]
         if worlds > batch_size:
             batch_keys = jnp.concatenate([batch_keys, jnp.repeat(batch_keys[:1], worlds - batch_size, axis=0)])
-        trace = jax.device_get(rollout(params, jax.device_put(batch_keys, per_world)))
+        try:
+            trace = jax.device_get(rollout(params, jax.device_put(batch_keys, per_world)))
+        except ActionShapeError as err:
+            raise ActionShapeError(f"evaluate: policy {_policy_name(policy)}: {err}") from None
+        faults = action_faults(trace["action"])
         batch_times_s.append(time.perf_counter() - start)
         if b == 0 and num_videos:
             frames = trace["frames"]
@@ -319,6 +356,7 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
                 "pick_step": _first_step(picked), "place_step": _first_step(placed), "home_step": _first_step(home),
                 "cube_x_m": float(trace["cube_start"][j, 0]), "cube_y_m": float(trace["cube_start"][j, 1]),
                 "bowl_x_m": float(trace["bowl_pos"][j, 0]), "bowl_y_m": float(trace["bowl_pos"][j, 1]),
+                **{name: int(counts[j]) for name, counts in faults.items()},
             })
         if verbose:
             done = rows[-1]["episode_index"] + 1
@@ -339,6 +377,8 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
         "substeps": config.substeps, "render": config.render, "image_sizes": config.image_sizes,
         **{s: {"rate": rates[s]["rate"], "ci95": list(rates[s]["ci95"]), "successes": rates[s]["successes"]}
            for s in SUBTASKS},
+        **{name: sum(r[name] for r in rows) for name in ("nonfinite_actions", "clipped_actions")},
+        "episodes_with_nonfinite_actions": sum(r["nonfinite_actions"] > 0 for r in rows),
         "wall_s": sum(batch_times_s), "first_batch_s": batch_times_s[0],
         "env_steps_per_s": env_steps_per_s, "device": str(mesh.devices.flat[0]),
     }

@@ -133,6 +133,9 @@ def test_a_new_model_is_one_module_and_one_registry_line(tmp_path, monkeypatch):
     # The run's checkpoint gives the same policy as the exported folder.
     from_checkpoint = pipeline.policy_from_checkpoint(tmp_path / "run")
     np.testing.assert_array_equal(from_checkpoint.predict_chunk(obs), loaded.predict_chunk(obs))
+    # Each records the rate it was trained at: the dataset's fps.
+    assert trained.policy.control_hz == loaded.control_hz == from_checkpoint.control_hz == 10.0
+    assert loaded.with_execution(loaded.execution).control_hz == 10.0
 
 
 def test_unknown_model_types_name_the_registered_ones(tmp_path):

@@ -87,6 +87,7 @@ def fit(
     model_type: str | None = None,
     model_config: Any = None,
     resume: bool | int = False,
+    control_hz: float | None = None,
     progress: bool = True,
     on_step: Callable[[int, TrainState], None] | None = None,
 ) -> FitResult:
@@ -99,6 +100,7 @@ def fit(
         order), skipping newer corrupt ones with a warning (``Checkpointer.resume``); an int N continues from step
         N. Without it, a ``run_dir`` that already holds checkpoints is refused (nothing is overwritten).
     on_step: called as ``on_step(step, state)`` after every step (and its checkpoint, if any).
+    control_hz: the training data's rate (its fps), written to ``config.json`` for the policies made from the run.
     A step whose loss or gradients are not finite stops the run with ``TrainingDivergedError`` at the next
     logging, validation or checkpoint step (no checkpoint of it is written; the earlier ones stay).
     """
@@ -110,6 +112,7 @@ def fit(
         "train_config": config.to_dict(),
         "model_type": model_type,
         "model_config": dataclasses.asdict(model_config) if dataclasses.is_dataclass(model_config) else model_config,
+        "control_hz": None if control_hz is None else float(control_hz),
     }
     checkpointer = Checkpointer(run_dir / CHECKPOINT_DIR, keep=config.keep_checkpoints, keep_best=config.keep_best)
     optimizer = make_optimizer(config)
