@@ -6,17 +6,36 @@ imports conftest.py before any test module touches a device). Single-device code
 land on device 0 unless sharded explicitly.
 """
 
+import atexit
 import os
+import shutil
+import sys
+import tempfile
 
 _FLAG = "--xla_force_host_platform_device_count=2"
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 
+# A persistent compilation cache private to this test session: MJX programs take minutes to compile on a CPU, and
+# the session compiles some of them more than once (in the subprocesses of command-line tests, in each pytest-xdist
+# worker, after a cache of compiled functions dropped them). The first process of the session makes the folder and
+# removes it at exit; the processes it starts inherit it through the environment. Never a user's own cache: an
+# inherited JAX_COMPILATION_CACHE_DIR is replaced for the session.
+_CACHE_ENV = "JAXACT_TEST_SESSION_COMPILATION_CACHE"
+if not os.path.isdir(os.environ.get(_CACHE_ENV, "")):
+    os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="jaxact-test-xla-cache-")
+    atexit.register(shutil.rmtree, os.environ[_CACHE_ENV], ignore_errors=True)
+os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_CACHE_ENV]
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"  # programs that compile in under a second: not kept
+if "jax" in sys.modules:  # imported before this file (a plugin): its config already read the environment
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
+
 # The ACT fixtures' LeRobot weights are committed xz-compressed (tests/fixtures/unpack.py); unpack them once.
-import sys as _sys
 from pathlib import Path as _Path
 
-_sys.path.insert(0, str(_Path(__file__).resolve().parent / "fixtures"))
+sys.path.insert(0, str(_Path(__file__).resolve().parent / "fixtures"))
 from unpack import unpack_fixtures as _unpack_fixtures  # noqa: E402
 
 _unpack_fixtures()
@@ -35,3 +54,4 @@ def pytest_report_header(config):
         except metadata.PackageNotFoundError:
             versions.append(f"{name} (not installed)")
     return [f"jaxact tested with Python {platform.python_version()}: " + ", ".join(versions)]
+
