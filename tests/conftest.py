@@ -12,6 +12,8 @@ import shutil
 import sys
 import tempfile
 
+import pytest
+
 _FLAG = "--xla_force_host_platform_device_count=2"
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
@@ -55,3 +57,55 @@ def pytest_report_header(config):
             versions.append(f"{name} (not installed)")
     return [f"jaxact tested with Python {platform.python_version()}: " + ", ".join(versions)]
 
+
+# ------------------------------------------------------------------------------------------ pytest-xdist
+# The whole suite (``python -m pytest`` with no paths) runs in worker processes: XLA compiles a program on one core,
+# and compiling dominates this suite, so two workers on a 2-core CPU take about half the time. Each test file is
+# one unit of work (its module fixtures are built once); the sim files that share the compiled rollouts of
+# tests/sim/sim_cases.py are one unit, so those are compiled once. The longest units start first.
+_SHARED_SIM_CASES = ("test_collect.py", "test_env.py", "test_evaluate.py", "test_evaluate_sharded.py",
+                     "test_expert.py")
+_LONGEST_FIRST = ("sim/sim_cases", "test_cli.py")
+_MAX_WORKERS = 4  # each worker holds its own compiled programs (~2 GB)
+
+
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (pyproject's addopts): up to 4 workers for the whole suite; in-process when given paths."""
+    if config.args_source != pytest.Config.ArgsSource.TESTPATHS or _cpu_count() < 2:
+        return 0
+    return min(_cpu_count(), _MAX_WORKERS)
+
+
+def _work_unit(nodeid: str) -> str:
+    """The unit of work of a test id (``tests/sim/test_env.py::test_x`` -> ``tests/sim/sim_cases``)."""
+    path = nodeid.split("::", 1)[0]
+    folder, _, name = path.rpartition("/")
+    return f"{folder}/sim_cases" if folder.endswith("sim") and name in _SHARED_SIM_CASES else path
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    from xdist.scheduler import LoadScopeScheduling
+
+    class _WorkUnits(LoadScopeScheduling):
+        def _split_scope(self, nodeid):
+            return _work_unit(nodeid)
+
+    return _WorkUnits(config, log)
+
+
+def pytest_collection_modifyitems(config, items):
+    if hasattr(config, "workerinput"):  # an xdist worker: its order is the order units are handed out
+        def rank(item):
+            unit = _work_unit(item.nodeid)
+            return next((i for i, first in enumerate(_LONGEST_FIRST) if unit.endswith(first)), len(_LONGEST_FIRST))
+
+        items.sort(key=rank)  # stable: file order otherwise
