@@ -56,6 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.features import IMAGE_PREFIX, OBS_STATE
+from jaxact.files import atomic_write_bytes
 from jaxact.models.normalize import unit_float_image
 
 __all__ = [
@@ -523,9 +524,8 @@ class Policy(PolicyBase):
             "control_hz": self.control_hz,
         }
         host_params = jax.tree_util.tree_map(np.asarray, self.params)
-        tmp = directory / (PARAMS_FILE + ".tmp")
-        tmp.write_bytes(serialization.msgpack_serialize(serialization.to_state_dict(host_params)))
-        os.replace(tmp, directory / PARAMS_FILE)
+        atomic_write_bytes(directory / PARAMS_FILE,
+                           serialization.msgpack_serialize(serialization.to_state_dict(host_params)))
         save_norm_stats(directory / NORM_STATS_FILE, self.norm_stats)
         (directory / POLICY_CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
         return directory

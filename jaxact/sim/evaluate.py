@@ -44,6 +44,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxact.features import CAMERA_TOP, CAMERA_WRIST, OBS_STATE
+from jaxact.files import atomic_write, atomic_write_text
 from jaxact.models.policy import PolicyBase, PolicyProtocol
 from jaxact.sim import so101
 from jaxact.sim.env import BOWL_POS, CUBE_POS, EnvConfig, PickPlaceEnv, policy_observation
@@ -393,9 +394,7 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
 def _write_outputs(result: EvalResult, out_dir: Path, frames, config: EnvConfig) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     summary_path = out_dir / "summary.json"
-    tmp = summary_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result.summary, indent=2) + "\n")
-    os.replace(tmp, summary_path)
+    atomic_write_text(summary_path, json.dumps(result.summary, indent=2) + "\n")
     table_path = out_dir / "episodes.csv"
     with open(table_path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(result.episodes[0]))
@@ -418,7 +417,7 @@ def write_side_by_side_mp4(path: str | os.PathLike, videos: list[np.ndarray], fp
     Frames of different heights are padded (black) to the tallest; the canvas is padded to even sizes
     (yuv420p).
     """
-    import av
+    from jaxact.data.video import VideoEncoder, VideoEncoding
 
     if not videos:
         raise ValueError("write_side_by_side_mp4: no camera frames given")
@@ -430,16 +429,11 @@ def write_side_by_side_mp4(path: str | os.PathLike, videos: list[np.ndarray], fp
     padded = [np.pad(v, ((0, 0), (0, height - v.shape[1]), (0, 0), (0, 0))) for v in videos]
     canvas = np.concatenate(padded, axis=2)
     canvas = np.pad(canvas, ((0, 0), (0, canvas.shape[1] % 2), (0, canvas.shape[2] % 2), (0, 0)))
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp.mp4")
-    with av.open(str(tmp), mode="w") as container:
-        stream = container.add_stream("libx264", rate=fps, options={"crf": "23", "preset": "veryfast"})
-        stream.pix_fmt = "yuv420p"
-        stream.height, stream.width = int(canvas.shape[1]), int(canvas.shape[2])
-        for rgb in canvas:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb, np.uint8),
-                                                                   format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    os.replace(tmp, path)
+    encoding = VideoEncoding(vcodec="h264", g=None, crf=23, preset="veryfast")
+
+    def encode(tmp: Path) -> None:
+        with VideoEncoder(tmp, fps, (int(canvas.shape[1]), int(canvas.shape[2])), encoding,
+                          faststart=False) as encoder:
+            encoder.write_frames(canvas.astype(np.uint8, copy=False))
+
+    atomic_write(path, encode)

@@ -7,6 +7,7 @@ import json
 import os
 from pathlib import Path
 
+from jaxact.files import atomic_write_text
 from jaxact.models.train.config import TrainConfig, TrainConfigError
 
 __all__ = ["METRICS_FILE", "PLOT_FILE", "MetricsSink", "NullSink", "read_metrics", "plot_metrics"]
@@ -23,9 +24,8 @@ class MetricsSink:
         if resume_step is not None and self.path.exists():
             kept = [line for line in self.path.read_text().splitlines()
                     if line.strip() and json.loads(line).get("step", 0) <= resume_step]
-            tmp = self.path.with_suffix(".jsonl.tmp")
-            tmp.write_text("".join(line + "\n" for line in kept))
-            os.replace(tmp, self.path)  # drop entries the killed run logged after its last checkpoint
+            # drop entries the killed run logged after its last checkpoint
+            atomic_write_text(self.path, "".join(line + "\n" for line in kept))
         self.file = open(self.path, "a", encoding="utf-8")
         self.wandb_run = None
         self.tensorboard = None
