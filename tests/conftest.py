@@ -91,10 +91,14 @@ def _work_unit(nodeid: str) -> str:
     return f"{folder}/sim_cases" if folder.endswith("sim") and name in _SHARED_SIM_CASES else path
 
 
+try:  # pytest-xdist, the dev extra's: it calls the hook below; without it pytest never does
+    from xdist.scheduler import LoadScopeScheduling
+except ImportError:
+    LoadScopeScheduling = None
+
+
 @pytest.hookimpl(optionalhook=True)
 def pytest_xdist_make_scheduler(config, log):
-    from xdist.scheduler import LoadScopeScheduling
-
     class _WorkUnits(LoadScopeScheduling):
         def _split_scope(self, nodeid):
             return _work_unit(nodeid)
