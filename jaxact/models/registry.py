@@ -33,7 +33,7 @@ from typing import Any, Protocol
 
 import jax
 
-from jaxact.models import act, bc
+from jaxact.models import act, bc, small_cnn
 from jaxact.models.normalize import host_stats, with_norm_stats
 from jaxact.models.policy import Execution, Policy, PolicyError, PolicySpec, dataclass_from_dict
 
@@ -76,6 +76,7 @@ class ModelEntry:
 MODELS: dict[str, ModelEntry] = {
     act.MODEL_TYPE: ModelEntry(act, "act_study"),
     bc.MODEL_TYPE: ModelEntry(bc, "bc_study"),
+    small_cnn.MODEL_TYPE: ModelEntry(small_cnn, "small_cnn_cpu"),
 }
 
 

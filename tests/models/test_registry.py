@@ -139,7 +139,7 @@ def test_a_new_model_is_one_module_and_one_registry_line(tmp_path, monkeypatch):
 
 
 def test_unknown_model_types_name_the_registered_ones(tmp_path):
-    with pytest.raises(PolicyError, match=r"model_type 'vit' is unknown; expected one of \['act', 'bc'\]"):
+    with pytest.raises(PolicyError, match=r"model_type 'vit' is unknown; expected one of \['act', 'bc', 'small_cnn'\]"):
         pipeline.train_policy(DATASET, tmp_path, model_type="vit", progress=False)
     with pytest.raises(PolicyError, match="unknown"):
         registry.config_from_dict("vit", {})

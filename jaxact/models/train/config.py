@@ -99,6 +99,14 @@ class TrainConfig:
         base.update(overrides)
         return cls(**base)
 
+    @classmethod
+    def small_cnn_cpu(cls, **overrides) -> "TrainConfig":
+        """The small CNN's CPU preset: AdamW lr 5e-4 (encoders too), wd 1e-4, clip 10, batch 32, 5k steps."""
+        base = dict(lr=5e-4, backbone_lr=5e-4, batch_size=32, steps=5_000, eval_every=1_000, save_every=5_000,
+                    log_every=100)
+        base.update(overrides)
+        return cls(**base)
+
     def replace(self, **changes) -> "TrainConfig":
         return dataclasses.replace(self, **changes)
 
