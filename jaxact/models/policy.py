@@ -291,10 +291,12 @@ class PolicyBase:
         return self
 
     def initial_state(self, batch_size: int) -> Any:
-        raise NotImplementedError
+        """The policy's state for ``batch_size`` worlds (a pytree); each subclass defines it."""
+        raise NotImplementedError(f"{type(self).__name__} must define initial_state(batch_size)")
 
     def step(self, params, state, obs):
-        raise NotImplementedError
+        """``(action (B, A), new_state)`` for one control step; each subclass defines it."""
+        raise NotImplementedError(f"{type(self).__name__} must define step(params, state, obs)")
 
     def _inputs(self, obs) -> dict[str, Any]:
         """The arrays ``step`` reads (strings such as 'task' dropped, so jit sees arrays only)."""

@@ -70,10 +70,10 @@ class NullSink:
     """The metrics sink of processes other than 0 (only process 0 writes run files)."""
 
     def write(self, record: dict) -> None:
-        pass
+        """Drop the record: only process 0 writes metrics."""
 
     def close(self) -> None:
-        pass
+        """Nothing to close."""
 
 
 def read_metrics(path: str | os.PathLike) -> list[dict]:
