@@ -33,6 +33,8 @@ __all__ = ["main", "build_parser", "parse_size", "parse_assignments", "format_ra
 
 EXPERT = "expert"
 SUBTASKS = ("pick", "place", "full")
+# jaxact.models.registry.model_types(), spelled out so that building the parser imports no model
+TRAIN_MODELS = ("act", "bc", "small_cnn")
 
 
 # --------------------------------------------------------------------------------------------- parsing helpers
@@ -98,21 +100,22 @@ def format_rate_table(results: Mapping[str, Any]) -> str:
 
 
 def env_config_for_policy(policy, base=None, image_size: tuple[int, int] | None = None):
-    """The ``EnvConfig`` to evaluate ``policy`` in: the camera sizes ACT was trained at (its config's
-    ``image_shapes``), else ``image_size``, else ``base``'s. BC resizes inside the model, so any size works."""
+    """The ``EnvConfig`` to evaluate ``policy`` in: ``image_size`` for both cameras if given, else the sizes the
+    policy's model was trained at (``jaxact.models.registry.camera_sizes``: ACT's and the small CNN's; BC resizes
+    inside the model and takes any size), else ``base``'s."""
     from jaxact.sim.env import EnvConfig
 
     base = base or EnvConfig()
-    sizes = {}
-    config = getattr(policy, "model_config", None)
     if image_size is not None:
-        sizes = {"top_size_hw": tuple(image_size), "wrist_size_hw": tuple(image_size)}
-    elif getattr(policy, "model_type", None) == "act" and config is not None:
-        for key, shape in zip(config.image_keys, config.image_shapes):
-            if key == CAMERA_TOP:
-                sizes["top_size_hw"] = tuple(shape)
-            elif key == CAMERA_WRIST:
-                sizes["wrist_size_hw"] = tuple(shape)
+        return dataclasses.replace(base, top_size_hw=tuple(image_size), wrist_size_hw=tuple(image_size))
+    model_type, config = getattr(policy, "model_type", None), getattr(policy, "model_config", None)
+    if model_type is None or config is None:  # the scripted expert, a random policy
+        return base
+    from jaxact.models.registry import camera_sizes
+
+    trained = camera_sizes(model_type, config)
+    sizes = {field: trained[key] for key, field in ((CAMERA_TOP, "top_size_hw"), (CAMERA_WRIST, "wrist_size_hw"))
+             if key in trained}
     return dataclasses.replace(base, **sizes)
 
 
@@ -153,7 +156,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from jaxact.models.pipeline import train_policy
-    from jaxact.models.train import TrainConfig
+    from jaxact.models.registry import train_preset
     from jaxact.models.weights import resolve_backbone_weights
 
     model_overrides = parse_assignments(args.model_set, "--model-set")
@@ -168,7 +171,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             train_overrides[name] = value
     if args.lr is not None and args.backbone_lr is None:
         train_overrides["backbone_lr"] = args.lr
-    preset = TrainConfig.act_study if args.model == "act" else TrainConfig.bc_study
+    preset = train_preset(args.model)
     train_config = preset(**train_overrides)
     trained = train_policy(args.dataset, args.run_dir, model_type=args.model, model_overrides=model_overrides,
                            train_config=train_config, split=args.split, split_seed=args.split_seed,
@@ -272,18 +275,19 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("dataset", type=Path, help="LeRobotDataset folder (holds meta/info.json)")
     train.add_argument("run_dir", type=Path,
                        help="output folder (refused if it holds checkpoints, unless --resume or --resume-step)")
-    train.add_argument("--model", choices=("act", "bc"), default="act", help="policy type")
-    train.add_argument("--steps", type=int, default=None, help="optimizer updates (preset: ACT 100000, BC 50000)")
-    train.add_argument("--batch-size", type=int, default=None, help="samples per update (preset: ACT 8, BC 32)")
+    train.add_argument("--model", choices=TRAIN_MODELS, default="act",
+                       help="policy type, trained with its preset (TrainConfig.act_study, bc_study, small_cnn_cpu)")
+    train.add_argument("--steps", type=int, default=None, help="optimizer updates (preset: ACT 100000, BC 50000, small CNN 5000)")
+    train.add_argument("--batch-size", type=int, default=None, help="samples per update (preset: ACT 8, BC 32, small CNN 32)")
     train.add_argument("--lr", type=float, default=None,
                        help="learning rate (preset 1e-5; also the backbone's unless --backbone-lr)")
     train.add_argument("--backbone-lr", type=float, default=None, help="learning rate of the ResNet-18 backbone")
     train.add_argument("--seed", type=int, default=None, help="init / dropout / VAE noise seed (preset 1000)")
-    train.add_argument("--eval-every", type=int, default=None, help="validate every N steps (preset: ACT 5000, BC 500)")
+    train.add_argument("--eval-every", type=int, default=None, help="validate every N steps (preset: ACT 5000, BC 500, small CNN 1000)")
     train.add_argument("--save-every", type=int, default=None,
-                       help="checkpoint every N steps (preset: ACT 20000, BC 500)")
+                       help="checkpoint every N steps (preset: ACT 20000, BC 500, small CNN 5000)")
     train.add_argument("--log-every", type=int, default=None,
-                       help="write train metrics every N steps (preset: ACT 200, BC 100)")
+                       help="write train metrics every N steps (preset: ACT 200, BC 100, small CNN 100)")
     train.add_argument("--chunk-size", type=int, default=None,
                        help="actions predicted per call (ACT default 100, BC 1)")
     train.add_argument("--n-action-steps", type=int, default=None,

@@ -51,6 +51,7 @@ __all__ = [
     "chunk",
     "dataset_norm_stats",
     "execution",
+    "camera_sizes",
     "config_for_dataset",
     "resolve_kernels",
     "act_apply",
@@ -758,6 +759,12 @@ def execution(config: ACTConfig) -> Execution:
     """How ACT runs its chunks: the ``n_action_steps`` queue, or temporal ensembling when
     ``temporal_ensemble_coeff`` is set."""
     return Execution(n_action_steps=config.n_action_steps, temporal_ensemble_coeff=config.temporal_ensemble_coeff)
+
+
+def camera_sizes(config: ACTConfig) -> dict[str, tuple[int, int]]:
+    """{camera key: (height, width)} ACT was built for: its backbone's feature maps and position embeddings are
+    sized for exactly these, so a policy is evaluated with cameras rendered at them."""
+    return {key: tuple(shape) for key, shape in zip(config.image_keys, config.image_shapes)}
 
 
 def config_for_dataset(base: Mapping[str, Any], overrides: Mapping[str, Any], *,

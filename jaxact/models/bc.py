@@ -45,7 +45,7 @@ from jaxact.models.policy import Execution, PolicyError
 from jaxact.models.resnet import CONSTANTS, ResNet18
 
 __all__ = ["MODEL_TYPE", "Config", "BCConfig", "BC", "TinyEncoder", "BCHead", "init", "apply", "loss", "chunk",
-           "dataset_norm_stats", "execution", "config_for_dataset", "resolve_kernels"]
+           "dataset_norm_stats", "execution", "camera_sizes", "config_for_dataset", "resolve_kernels"]
 
 MODEL_TYPE = "bc"
 BACKBONES = ("resnet18", "tiny")
@@ -305,6 +305,11 @@ def resolve_kernels(config: BCConfig, *, compute_dtype: str | None = None, devic
 def execution(config: BCConfig) -> Execution:
     """The study's execution of this model: queue of ``n_action_steps`` plus EMA ``ema_alpha``."""
     return config.execution()
+
+
+def camera_sizes(config: BCConfig) -> dict[str, tuple[int, int]]:
+    """{}: BC resizes every camera to ``image_size`` inside the model, so it takes images of any size."""
+    return {}
 
 
 def config_for_dataset(base: Mapping[str, Any], overrides: Mapping[str, Any], *,

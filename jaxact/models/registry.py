@@ -8,6 +8,7 @@ Every model module provides the same interface (:class:`ModelModule`)::
     loss, metrics = loss(variables, batch, rng, train, *, config)   # metrics hold "mae" in eval mode
     chunk = chunk(variables, obs, *, config)                        # (B, T, A) raw units
     execution(config) -> Execution                                  # how its chunks run by default
+    camera_sizes(config) -> {camera key: (h, w)}                    # the sizes to render at ({}: any)
     config_for_dataset(base, overrides, *, camera_shapes, backbone_weights) -> Config
     resolve_kernels(config, *, compute_dtype, devices, strict) -> Config   # "auto" kernels -> concrete ones
 
@@ -37,7 +38,7 @@ from jaxact.models import act, bc, small_cnn
 from jaxact.models.normalize import host_stats, with_norm_stats
 from jaxact.models.policy import Execution, Policy, PolicyError, PolicySpec, dataclass_from_dict
 
-__all__ = ["ModelModule", "ModelEntry", "MODELS", "model_types", "model_module", "train_preset", "config_from_dict",
+__all__ = ["ModelModule", "ModelEntry", "MODELS", "model_types", "model_module", "train_preset", "config_from_dict", "camera_sizes",
            "policy_spec", "ModelChunk", "init_variables", "build_policy"]
 
 
@@ -57,6 +58,8 @@ class ModelModule(Protocol):
     def chunk(self, variables: Any, obs: Mapping[str, Any], *, config: Any) -> jax.Array: ...
 
     def execution(self, config: Any) -> Execution: ...
+
+    def camera_sizes(self, config: Any) -> dict[str, tuple[int, int]]: ...
 
     def config_for_dataset(self, base: Mapping[str, Any], overrides: Mapping[str, Any], *,
                            camera_shapes: Mapping[str, tuple[int, int]], backbone_weights: Any = None) -> Any: ...
@@ -105,6 +108,11 @@ def train_preset(model_type: str) -> Callable[..., Any]:
 def config_from_dict(model_type: str, data: Mapping[str, Any], source: str = "model_config"):
     """The model config of ``model_type`` from its JSON dict (as ``policy.json`` and ``config.json`` hold it)."""
     return dataclass_from_dict(model_module(model_type, source).Config, data, source=source)
+
+
+def camera_sizes(model_type: str, config) -> dict[str, tuple[int, int]]:
+    """{camera key: (height, width)} to render a policy's cameras at: those it was trained at (empty: any size)."""
+    return dict(model_module(model_type).camera_sizes(config))
 
 
 def policy_spec(config) -> PolicySpec:

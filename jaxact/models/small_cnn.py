@@ -43,7 +43,7 @@ from jaxact.models.normalize import NORM_STATS, normalize, stats_of, unit_float_
 from jaxact.models.policy import Execution, PolicyError
 
 __all__ = ["MODEL_TYPE", "Config", "SmallCNNConfig", "SmallCNN", "KeypointEncoder", "SpatialSoftmax",
-           "random_shift", "init", "apply", "loss", "chunk", "dataset_norm_stats", "execution",
+           "random_shift", "init", "apply", "loss", "chunk", "dataset_norm_stats", "execution", "camera_sizes",
            "config_for_dataset", "resolve_kernels"]
 
 MODEL_TYPE = "small_cnn"
@@ -290,6 +290,12 @@ def resolve_kernels(config: SmallCNNConfig, *, compute_dtype: str | None = None,
 def execution(config: SmallCNNConfig) -> Execution:
     """A queue of ``n_action_steps``, or temporal ensembling with ``temporal_ensemble_coeff``."""
     return config.execution()
+
+
+def camera_sizes(config: SmallCNNConfig) -> dict[str, tuple[int, int]]:
+    """{camera key: (height, width)} the encoders see: ``image_size`` for every camera (other sizes are resized
+    inside the model, so this is the size to render at, not a requirement)."""
+    return {key: tuple(config.image_size) for key in config.image_keys}
 
 
 def config_for_dataset(base: Mapping[str, Any], overrides: Mapping[str, Any], *,

@@ -21,7 +21,8 @@ from jaxact.models.train import TrainConfig
 
 DATASET = Path(__file__).parents[1] / "fixtures" / "datasets" / "lerobot06_v30_av1"  # 3 episodes, 38 frames
 MODELS_DIR = Path(__file__).parents[2] / "jaxact" / "models"
-INTERFACE = ("init", "dataset_norm_stats", "loss", "chunk", "execution", "config_for_dataset", "resolve_kernels")
+INTERFACE = ("init", "dataset_norm_stats", "loss", "chunk", "execution", "camera_sizes", "config_for_dataset",
+             "resolve_kernels")
 
 
 @pytest.mark.parametrize("model_type", sorted(registry.MODELS))
@@ -174,3 +175,31 @@ def test_policy_folders_saved_before_the_model_interface_still_load():
         assert set(policy.params[normalize.NORM_STATS]) == {OBS_STATE, ACTION}
         chunk = jax.jit(policy.model_chunk_fn)(policy.params, obs)  # the model's chunk on raw observations
         np.testing.assert_allclose(np.asarray(chunk), expected[f"{name}_chunk"], rtol=1e-6, atol=1e-6)
+
+
+def test_a_policy_is_evaluated_with_cameras_at_the_sizes_its_model_was_trained_at():
+    from jaxact.cli import TRAIN_MODELS, env_config_for_policy
+    from jaxact.features import CAMERA_TOP, CAMERA_WRIST
+    from jaxact.sim import EnvConfig, ScriptedExpert
+
+    assert TRAIN_MODELS == registry.model_types()  # `jaxact train --model` offers every registered model
+    configs = {
+        "act": registry.model_module("act").Config(image_keys=(CAMERA_TOP, CAMERA_WRIST),
+                                                   image_shapes=((72, 96), (48, 64))),
+        "small_cnn": registry.model_module("small_cnn").Config(image_size=(60, 80)),
+        "bc": registry.model_module("bc").Config(image_size=(224, 224)),
+    }
+    assert registry.camera_sizes("act", configs["act"]) == {CAMERA_TOP: (72, 96), CAMERA_WRIST: (48, 64)}
+    assert registry.camera_sizes("small_cnn", configs["small_cnn"]) == {CAMERA_TOP: (60, 80), CAMERA_WRIST: (60, 80)}
+    assert registry.camera_sizes("bc", configs["bc"]) == {}  # BC resizes inside the model: any size
+    base = EnvConfig(top_size_hw=(96, 128), wrist_size_hw=(96, 128))
+    rendered = {}
+    for model_type, config in configs.items():
+        policy = types.SimpleNamespace(model_type=model_type, model_config=config)
+        env = env_config_for_policy(policy, base)
+        rendered[model_type] = (env.top_size_hw, env.wrist_size_hw)
+        assert env_config_for_policy(policy, base, image_size=(30, 40)).image_sizes == {"top": (30, 40),
+                                                                                         "wrist": (30, 40)}
+    assert rendered == {"act": ((72, 96), (48, 64)), "small_cnn": ((60, 80), (60, 80)),
+                        "bc": ((96, 128), (96, 128))}
+    assert env_config_for_policy(ScriptedExpert(), base) == base
