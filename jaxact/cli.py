@@ -265,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect.set_defaults(run=_cmd_collect)
 
     train = commands.add_parser(
-        "train", formatter_class=fmt, help="train ACT or BC on any LeRobotDataset folder",
+        "train", formatter_class=fmt, help="train ACT, BC or the small CNN on any LeRobotDataset folder",
         description="Train ACT (LeRobot 0.6.1's model and AdamW preset) or the study's BC on a LeRobotDataset "
                     "(v3.0 or v2.1) folder: split by whole episodes, normalisation statistics from the training "
                     "episodes, orbax checkpoints, metrics.jsonl and loss.png in RUN_DIR, the best checkpoint's "
@@ -276,7 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("run_dir", type=Path,
                        help="output folder (refused if it holds checkpoints, unless --resume or --resume-step)")
     train.add_argument("--model", choices=TRAIN_MODELS, default="act",
-                       help="policy type, trained with its preset (TrainConfig.act_study, bc_study, small_cnn_cpu)")
+                       help="policy type, trained with its TrainConfig (act_study, bc_study, small_cnn_cpu) "
+                            "(default: %(default)s)")
     train.add_argument("--steps", type=int, default=None, help="optimizer updates (preset: ACT 100000, BC 50000, small CNN 5000)")
     train.add_argument("--batch-size", type=int, default=None, help="samples per update (preset: ACT 8, BC 32, small CNN 32)")
     train.add_argument("--lr", type=float, default=None,
@@ -303,7 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "$JAXACT_CACHE or ~/.cache/jaxact/weights, SHA-256 checked), a URL, or a local "
                             "torchvision .pth/.safetensors (default: random init)")
     train.add_argument("--model-set", action="append", default=[], metavar="FIELD=VALUE",
-                       help="any ACTConfig / BCConfig field, e.g. n_encoder_layers=2 (JSON values; repeatable)")
+                       help="any ACTConfig / BCConfig / SmallCNNConfig field, e.g. n_encoder_layers=2 (JSON values; "
+                            "repeatable)")
     train.add_argument("--train-set", action="append", default=[], metavar="FIELD=VALUE",
                        help="any TrainConfig field, e.g. compute_dtype=bfloat16 (JSON values; repeatable)")
     train.add_argument("--resume", action="store_true",
