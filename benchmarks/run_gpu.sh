@@ -72,10 +72,12 @@ for what in "$@"; do case $what in
   train-unfused) run train_step_unfused timeout 170 python3 benchmarks/train_step.py --dtypes bfloat16 --unfused-attention --no-predict ;;
   train-stems) run train_step timeout 260 python3 benchmarks/train_step.py --lerobot --dtypes bfloat16
                run train_step_direct_stem timeout 100 python3 benchmarks/train_step.py --dtypes bfloat16 --stem direct --no-predict ;;
-  study)  # issue 17's study in one call: collect, train ACT for what the budget allows, evaluate, report + bundle
+  study)  # the study in one call: collect, train ACT for what the budget allows, evaluate, report + bundle
+    # (STUDY_LEAVE_S: seconds the training leaves for the evaluation, default 200; STUDY_ARGS: more flags)
     left=$((570 - SECONDS))
     run study timeout $left python3 examples/reproduce_study.py collect train-act eval-act report --policies act \
-        --out /tmp/study --time-budget-s $((left - 20)) --allow-partial ${STUDY_ARGS:-} --bundle "$OUT/study_bundle.tar.gz"
+        --out /tmp/study --time-budget-s $((left - 20)) --leave-after-training-s ${STUDY_LEAVE_S:-200} \
+        --allow-partial ${STUDY_ARGS:-} --bundle "$OUT/study_bundle.tar.gz"
     cp /tmp/study/results.json /tmp/study/results.md "$OUT/" 2>/dev/null ;;
   tests)  run tests timeout 300 python3 -m pytest -q -x -p no:cacheprovider tests/models tests/sim/test_render.py ;;
 esac; done

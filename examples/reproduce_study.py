@@ -288,11 +288,18 @@ def read_json(path: Path) -> Any:
 
 
 class Budget:
-    """Wall time left to this call: ``total_s`` from ``start`` (None: no limit); ``clock`` is injectable."""
+    """Wall time left to this call: ``total_s`` from ``start`` (None: no limit); ``clock`` is injectable.
 
-    def __init__(self, total_s: float | None, *, reserve_s: float = 45.0, clock: Callable[[], float] = time.monotonic,
-                 start: float | None = None):
+    reserve_s: kept for saving and writing results. after_training_s: also left by a training for what follows it
+    in the same call (its evaluation), so that one call can train, evaluate and write results.
+    """
+
+    def __init__(self, total_s: float | None, *, reserve_s: float = 45.0, after_training_s: float = 0.0,
+                 clock: Callable[[], float] = time.monotonic, start: float | None = None):
+        if after_training_s < 0:
+            raise StudyError(f"--leave-after-training-s: expected seconds >= 0, got {after_training_s}")
         self.total_s, self.reserve_s, self.clock = total_s, float(reserve_s), clock
+        self.after_training_s = float(after_training_s)
         self.start = clock() if start is None else start
 
     def left_s(self) -> float:
@@ -303,8 +310,8 @@ class Budget:
         return self.left_s() - self.reserve_s >= needed_s
 
     def training_should_stop(self, step: int) -> bool:
-        """``fit``'s ``should_stop``: stop when only the reserve is left."""
-        return self.left_s() <= self.reserve_s
+        """``fit``'s ``should_stop``: stop when only the reserve and ``after_training_s`` are left."""
+        return self.left_s() <= self.reserve_s + self.after_training_s
 
 
 def demo_split(count: int) -> tuple[int, int]:
@@ -455,7 +462,7 @@ class Study:
         if status.get("complete"):
             self.say(f"train {label}: done ({status['step']} steps)")
             return status
-        if not self.budget.allows(self.min_train_start_s):
+        if not self.budget.allows(self.min_train_start_s + self.budget.after_training_s):
             self.say(f"train {label}: {self.budget.left_s():.0f} s left, not enough to start; rerun to go on")
             return status
         smoke = self.config.is_smoke
@@ -1068,6 +1075,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "next call) and evaluations that no longer fit wait for the next call")
     parser.add_argument("--reserve-s", type=float, default=45.0,
                         help="seconds of the budget kept for saving and writing results (default: %(default)s)")
+    parser.add_argument("--leave-after-training-s", type=float, default=0.0,
+                        help="with --time-budget-s: seconds a training leaves for the stages after it in the same "
+                             "call (e.g. 'train-act eval-act' in one call; default: %(default)s)")
     parser.add_argument("--backbone-weights", default=None,
                         help="ResNet-18 init: 'imagenet' (torchvision's file, downloaded once, hash-checked; the "
                              "default without --smoke), 'none' (random; the default with --smoke), a path or a URL")
@@ -1110,6 +1120,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         stages = parse_stages(args.stages, args.policies)
         weights = args.backbone_weights or ("none" if args.smoke else "imagenet")
         study = Study(args.out, config, tuple(args.policies), Budget(args.time_budget_s, reserve_s=args.reserve_s,
+                                                                     after_training_s=args.leave_after_training_s,
                                                                      start=start),
                       weights, strict_weights=args.strict_weights, allow_partial=args.allow_partial,
                       progress=not args.quiet, recipes=recipes,

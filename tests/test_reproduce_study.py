@@ -133,6 +133,15 @@ def test_the_budget_keeps_its_reserve():
     assert budget.training_should_stop(2) and budget.left_s() == 10.0
     unlimited = m.Budget(None)
     assert unlimited.allows(1e9) and not unlimited.training_should_stop(1)
+    # a training that leaves 20 s for its evaluation in the same call stops 20 s before the reserve
+    now[0] = 100.0
+    leaving = m.Budget(60.0, reserve_s=10.0, after_training_s=20.0, clock=lambda: now[0])
+    now[0] = 129.0
+    assert not leaving.training_should_stop(1) and leaving.allows(20.0)
+    now[0] = 130.0
+    assert leaving.training_should_stop(2) and leaving.allows(20.0) and not leaving.allows(20.5)
+    with pytest.raises(m.StudyError, match="--leave-after-training-s"):
+        m.Budget(60.0, after_training_s=-1.0)
 
 
 def test_a_run_folder_keeps_its_dataset_settings_and_a_foreign_folder_is_refused(tmp_path):
@@ -156,6 +165,8 @@ def test_a_run_folder_keeps_its_dataset_settings_and_a_foreign_folder_is_refused
 # ----------------------------------------------------------------------------------------------------- train
 class StopAtStep:
     """A budget that runs out after ``step`` updates (what the wall clock does on a GPU)."""
+
+    after_training_s = 0.0
 
     def __init__(self, step):
         self.step = step
