@@ -40,7 +40,8 @@ import numpy as np
 
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, OBS_STATE, camera_name
 from jaxact.models.kernels import KernelConfig
-from jaxact.models.normalize import NORM_STATS, imagenet_normalize, normalize, stats_of, unit_float_image, unnormalize
+from jaxact.models.normalize import (imagenet_normalize, normalize, params_dtype, stats_of, unit_float_image,
+                                     unnormalize, without_norm_stats)
 from jaxact.models.policy import Execution, PolicyError
 from jaxact.models.resnet import CONSTANTS, ResNet18
 
@@ -182,11 +183,6 @@ class BCHead(nn.Module):
         return x.reshape(x.shape[0], config.chunk_size, config.action_dim)
 
 
-def _compute_dtype(variables) -> Any:
-    """The model computes in its parameters' dtype (float32, or bfloat16 when the train step casts them)."""
-    return jax.tree_util.tree_leaves(variables["params"])[0].dtype
-
-
 def _model_inputs(config: BCConfig, variables, obs, dtype):
     """Raw observations (state raw units, images uint8 or float [0, 1]) -> normalised model inputs in ``dtype``."""
     images = {}
@@ -198,11 +194,6 @@ def _model_inputs(config: BCConfig, variables, obs, dtype):
     state_stats = stats_of(variables, OBS_STATE, "BC", config.state_dim)
     state = normalize(jnp.asarray(obs[OBS_STATE], jnp.float32), state_stats).astype(dtype)
     return images, state
-
-
-def _trace_variables(variables) -> dict:
-    """The collections the linen module reads (no norm stats)."""
-    return {name: value for name, value in variables.items() if name != NORM_STATS}
 
 
 @functools.lru_cache(maxsize=8)
@@ -234,10 +225,10 @@ def init(rng: jax.Array, config: BCConfig, *, backbone: Mapping[str, Any] | None
 
 def apply(variables, obs, *, config: BCConfig, train: bool = False, rng: jax.Array | None = None):
     """Normalised action predictions (B, K, A) float32 for raw observations."""
-    dtype = _compute_dtype(variables)
+    dtype = params_dtype(variables)
     images, state = _model_inputs(config, variables, obs, dtype)
     rngs = {"dropout": rng} if train else None
-    return BC(config, dtype=dtype).apply(_trace_variables(variables), images, state, train=train,
+    return BC(config, dtype=dtype).apply(without_norm_stats(variables), images, state, train=train,
                                          rngs=rngs).astype(jnp.float32)
 
 

@@ -22,7 +22,8 @@ import numpy as np
 from jaxact.features import IMAGENET_MEAN, IMAGENET_STD
 
 __all__ = ["NORM_EPS", "NORM_STATS", "NormStatsError", "unit_float_image", "normalize", "unnormalize",
-           "imagenet_normalize", "device_stats", "host_stats", "with_norm_stats", "stats_of"]
+           "imagenet_normalize", "device_stats", "host_stats", "with_norm_stats", "without_norm_stats",
+           "params_dtype", "stats_of"]
 
 # LeRobot's normaliser epsilon (MEAN_STD: (x - mean) / (std + eps)).
 NORM_EPS = 1e-8
@@ -85,6 +86,16 @@ def host_stats(norm_stats: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[st
 def with_norm_stats(variables: Mapping[str, Any], norm_stats: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """``variables`` with their ``"norm_stats"`` collection set to the mean/std of ``norm_stats``."""
     return {**variables, NORM_STATS: device_stats(norm_stats)}
+
+
+def without_norm_stats(variables: Mapping[str, Any]) -> dict[str, Any]:
+    """``variables`` less the ``"norm_stats"`` collection: what a linen module's ``apply`` reads."""
+    return {name: value for name, value in variables.items() if name != NORM_STATS}
+
+
+def params_dtype(variables: Mapping[str, Any]) -> Any:
+    """The dtype a model computes in: its parameters' (float32, or bfloat16 when the train step casts them)."""
+    return jax.tree_util.tree_leaves(variables["params"])[0].dtype
 
 
 def stats_of(variables: Mapping[str, Any], key: str, model: str, width: int | None = None) -> Mapping[str, Any]:

@@ -39,7 +39,8 @@ import numpy as np
 
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, OBS_STATE, camera_name
 from jaxact.models.kernels import KernelConfig
-from jaxact.models.normalize import NORM_STATS, normalize, stats_of, unit_float_image, unnormalize
+from jaxact.models.normalize import (normalize, params_dtype, stats_of, unit_float_image, unnormalize,
+                                     without_norm_stats)
 from jaxact.models.policy import Execution, PolicyError
 
 __all__ = ["MODEL_TYPE", "Config", "SmallCNNConfig", "SmallCNN", "KeypointEncoder", "SpatialSoftmax",
@@ -182,10 +183,6 @@ def random_shift(images: jax.Array, rng: jax.Array, shift_px: int) -> jax.Array:
     return jax.vmap(crop)(padded, offsets)
 
 
-def _compute_dtype(variables) -> Any:
-    return jax.tree_util.tree_leaves(variables["params"])[0].dtype
-
-
 def _model_inputs(config: SmallCNNConfig, variables, obs, dtype, rng: jax.Array | None):
     """Raw observations -> (images in [-0.5, 0.5] per camera, normalised state), shifted when ``rng`` is given."""
     images = {}
@@ -201,10 +198,6 @@ def _model_inputs(config: SmallCNNConfig, variables, obs, dtype, rng: jax.Array 
     state_stats = stats_of(variables, OBS_STATE, "SmallCNN", config.state_dim)
     state = normalize(jnp.asarray(obs[OBS_STATE], jnp.float32), state_stats).astype(dtype)
     return images, state
-
-
-def _trace_variables(variables) -> dict:
-    return {name: value for name, value in variables.items() if name != NORM_STATS}
 
 
 @functools.lru_cache(maxsize=8)
@@ -224,9 +217,9 @@ def init(rng: jax.Array, config: SmallCNNConfig, *, backbone: Mapping[str, Any] 
 
 def apply(variables, obs, *, config: SmallCNNConfig, rng: jax.Array | None = None) -> jax.Array:
     """Normalised action predictions (B, K, A) float32 for raw observations; ``rng`` turns the random shift on."""
-    dtype = _compute_dtype(variables)
+    dtype = params_dtype(variables)
     images, state = _model_inputs(config, variables, obs, dtype, rng)
-    return SmallCNN(config, dtype=dtype).apply(_trace_variables(variables), images, state).astype(jnp.float32)
+    return SmallCNN(config, dtype=dtype).apply(without_norm_stats(variables), images, state).astype(jnp.float32)
 
 
 def chunk(variables, obs, *, config: SmallCNNConfig) -> jax.Array:
