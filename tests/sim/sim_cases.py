@@ -8,13 +8,14 @@ from jaxact.sim import EnvConfig, ScriptedExpert, evaluate
 
 PHYSICS = EnvConfig(render=False)
 RENDERED = EnvConfig(top_size_hw=(60, 80), wrist_size_hw=(24, 32))
-EXPERT_EPISODES = 4
+EXPERT_EPISODES = 2  # one world per device of the test session's 2 host devices (tests/conftest.py)
 
 
 @functools.lru_cache(maxsize=None)
-def expert_physics_run(seed: int = 0):
-    """The scripted expert, 4 in-distribution episodes in one batch, physics only."""
-    return evaluate(ScriptedExpert(), num_episodes=EXPERT_EPISODES, seed=seed, batch_size=EXPERT_EPISODES,
+def expert_physics_run(seed: int = 0, batch_size: int = EXPERT_EPISODES):
+    """The scripted expert, 2 in-distribution episodes, physics only; in one batch by default. ``batch_size=1``
+    runs them one per batch, each padded with a dummy world to the 2 devices: the same compiled 2-world rollout."""
+    return evaluate(ScriptedExpert(), num_episodes=EXPERT_EPISODES, seed=seed, batch_size=batch_size,
                     env_config=PHYSICS)
 
 

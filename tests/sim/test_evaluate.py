@@ -31,11 +31,12 @@ def test_wilson_interval_matches_known_values():
 
 
 def test_same_seed_gives_the_same_rollout_whatever_the_batch():
-    first = expert_physics_run(0)
-    again = evaluate(ScriptedExpert(), num_episodes=EXPERT_EPISODES, seed=0, batch_size=EXPERT_EPISODES,
-                     env_config=PHYSICS)
+    first = expert_physics_run(0)  # both episodes in one batch
+    again = expert_physics_run(0, batch_size=1)  # one episode per batch (the same compiled rollout, run twice)
+    assert again.summary["batch_size"] == 1 and first.summary["batch_size"] == EXPERT_EPISODES
     assert again.episodes == first.episodes  # every flag, first-success step and start pose
-    assert first["full"]["rate"] == 1.0 and first["full"]["ci95"] == pytest.approx(wilson_interval(4, 4))
+    assert first["full"]["rate"] == 1.0
+    assert first["full"]["ci95"] == pytest.approx(wilson_interval(EXPERT_EPISODES, EXPERT_EPISODES))
     assert first.summary["condition"] == "in_distribution" and first.summary["num_episodes"] == EXPERT_EPISODES
     # episode i starts from fold_in(PRNGKey(seed), i): independent of the batch it runs in, different per seed
     keys = np.asarray(episode_keys(0, np.arange(6)))

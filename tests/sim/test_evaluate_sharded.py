@@ -14,7 +14,7 @@ from sim_cases import EXPERT_EPISODES, PHYSICS, expert_physics_run
 
 def test_sharded_evaluation_equals_the_single_device_run():
     assert len(jax.local_devices()) == 2
-    sharded = expert_physics_run(0)  # default: the 4 worlds split 2 + 2 over both devices
+    sharded = expert_physics_run(0)  # default: the 2 worlds split 1 + 1 over both devices
     assert sharded.summary["num_devices"] == 2 and sharded.summary["worlds_per_batch"] == EXPERT_EPISODES
     single = evaluate(ScriptedExpert(), num_episodes=EXPERT_EPISODES, seed=0, batch_size=EXPERT_EPISODES,
                       env_config=PHYSICS, devices=1)
@@ -35,7 +35,7 @@ def test_sharded_evaluation_equals_the_single_device_run():
     single_trace, sharded_trace = traces
     np.testing.assert_array_equal(sharded_trace["returned_home"], single_trace["returned_home"])
     np.testing.assert_array_equal(sharded_trace["cube_start"], single_trace["cube_start"])
-    # Float rounding only (XLA emits different loops for 4 and 2 worlds): the expert's actions (degrees, 0-100
+    # Float rounding only (XLA emits different loops for 2 worlds and 1): the expert's actions (degrees, 0-100
     # gripper) agree to ~1e-4 at every step; the joint states differ by up to ~2 degrees while the arm is moving
     # fast through contacts and settle back to ~1e-5 at rest.
     np.testing.assert_allclose(sharded_trace["action"], single_trace["action"], rtol=0, atol=1e-2)
@@ -44,10 +44,11 @@ def test_sharded_evaluation_equals_the_single_device_run():
 
 
 def test_a_batch_not_divisible_by_the_device_count_is_padded_with_dropped_worlds():
-    assert padded_batch_size(3, 2) == 4 and padded_batch_size(4, 2) == 4 and padded_batch_size(5, 4) == 8
-    # batch 3 on 2 devices runs 4 worlds per batch (the 4-world rollout compiled for expert_physics_run is reused)
-    padded = evaluate(ScriptedExpert(), num_episodes=EXPERT_EPISODES, seed=0, batch_size=3, env_config=PHYSICS)
-    assert padded.summary["batch_size"] == 3 and padded.summary["worlds_per_batch"] == 4
+    assert padded_batch_size(1, 2) == 2 and padded_batch_size(3, 2) == 4 and padded_batch_size(4, 2) == 4
+    assert padded_batch_size(5, 4) == 8
+    # batch 1 on 2 devices runs 2 worlds per batch, one a dummy (the 2-world rollout of expert_physics_run is reused)
+    padded = expert_physics_run(0, batch_size=1)
+    assert padded.summary["batch_size"] == 1 and padded.summary["worlds_per_batch"] == 2
     assert [row["episode_index"] for row in padded.episodes] == list(range(EXPERT_EPISODES))  # no dummy leaks
     assert padded.episodes == expert_physics_run(0).episodes
     assert padded["full"]["episodes"] == EXPERT_EPISODES
