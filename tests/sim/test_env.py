@@ -16,17 +16,21 @@ from jaxact.features import CAMERA_TOP, CAMERA_WRIST, OBS_STATE, SO101_JOINT_NAM
 from jaxact.sim import env as env_lib
 from jaxact.sim import so101
 from jaxact.sim.env import EnvConfig, PickPlaceEnv
-from sim_cases import RENDERED, expert_rendered_run
+from jaxact.sim.evaluate import batched_env
+from sim_cases import PHYSICS, RENDERED, expert_rendered_run
 
 
 @pytest.fixture(scope="module")
 def physics_env():
-    return PickPlaceEnv(EnvConfig(render=False))
+    return PickPlaceEnv(PHYSICS)
 
 
 @pytest.fixture(scope="module")
-def jitted(physics_env):
-    return {"reset": jax.jit(jax.vmap(physics_env.reset)), "step": jax.jit(jax.vmap(physics_env.step))}
+def jitted():
+    # jit(vmap(reset)) and jit(vmap(step)) of the physics env: the functions every rollout of jaxact.sim.evaluate
+    # inlines, so the rollouts of this config traced later in the session reuse these traces.
+    reset, step = batched_env(PHYSICS)
+    return {"reset": reset, "step": step}
 
 
 # --------------------------------------------------------------------------------------------- scene, units
