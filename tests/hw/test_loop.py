@@ -224,9 +224,16 @@ def test_sigint_stops_the_loop_through_the_safe_stop(camera):
             time.sleep(0.005)
         os.kill(os.getpid(), signal.SIGINT)
 
-    threading.Thread(target=interrupt_after_five_ticks, daemon=True).start()
-    with pytest.raises(KeyboardInterrupt) as info:
-        run_policy(arm, {"top": camera}, policy, duration_s=30.0, config=THREAD)
+    # Ctrl-C in a user's process raises KeyboardInterrupt (Python's default handler). A pytest-xdist worker may
+    # hold a handler left by an earlier test or library (one run of the whole suite swallowed this SIGINT), so
+    # this test runs with the default handler and puts the previous one back.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=interrupt_after_five_ticks, daemon=True).start()
+        with pytest.raises(KeyboardInterrupt) as info:
+            run_policy(arm, {"top": camera}, policy, duration_s=30.0, config=THREAD)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert not arm.connected and 5 <= len(arm.sent) < 100
     assert "safe stop (torque off)" in "\n".join(info.value.__notes__)
 
