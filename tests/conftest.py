@@ -62,13 +62,11 @@ def pytest_report_header(config):
 # The whole suite (``python -m pytest`` with no paths) runs in worker processes: XLA compiles a program on one core,
 # and compiling dominates this suite, so two workers on a 2-core CPU take about half the time. Each test file is
 # one unit of work (its module fixtures are built once); the sim files that share the compiled rollouts of
-# tests/sim/sim_cases.py are one unit, so those are compiled once. The longest units start first (those that
-# compile MJX rollouts or ACT's ResNet-18 train steps), so no long unit starts while the other workers run out of
-# work; the many short units fill in behind them.
+# tests/sim/sim_cases.py are one unit, so those are compiled once. The two longest units start first, one per
+# worker; the others follow in file order.
 _SHARED_SIM_CASES = ("test_collect.py", "test_env.py", "test_evaluate.py", "test_evaluate_sharded.py",
                      "test_expert.py")
-_LONGEST_FIRST = ("sim/sim_cases", "test_cli.py", "models/test_train.py", "models/test_data_parallel.py",
-                  "models/test_act.py", "sim/test_evaluate_faults.py")
+_LONGEST_FIRST = ("sim/sim_cases", "test_cli.py")
 _MAX_WORKERS = 4  # each worker holds its own compiled programs (~2 GB)
 
 
