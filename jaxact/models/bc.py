@@ -40,8 +40,8 @@ import numpy as np
 
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, OBS_STATE, camera_name
 from jaxact.models.kernels import KernelConfig
-from jaxact.models.normalize import (imagenet_normalize, normalize, params_dtype, stats_of, unit_float_image,
-                                     unnormalize, without_norm_stats)
+from jaxact.models.normalize import (imagenet_normalize, normalize, params_dtype, state_action_stats, stats_of,
+                                     unit_float_image, unnormalize, without_norm_stats)
 from jaxact.models.policy import Execution, PolicyError
 from jaxact.models.resnet import CONSTANTS, ResNet18
 
@@ -275,15 +275,8 @@ Config = BCConfig
 def dataset_norm_stats(dataset_stats: Mapping[str, Mapping[str, Any]], config: BCConfig) -> dict:
     """The statistics BC normalises with: the dataset's mean/std (and other statistics) of the state and the
     action; images use ImageNet's constants inside the model."""
-    for key in (OBS_STATE, ACTION):
-        if key not in dataset_stats or "mean" not in dataset_stats[key] or "std" not in dataset_stats[key]:
-            raise PolicyError(f"BC needs norm stats 'mean' and 'std' for {key!r}; got features {sorted(dataset_stats)}")
-    for key, width in ((OBS_STATE, config.state_dim), (ACTION, config.action_dim)):
-        shape = np.shape(dataset_stats[key]["mean"])
-        if shape != (width,):
-            raise PolicyError(f"norm stats for {key!r} have shape {shape}; BCConfig expects ({width},)")
-    return {key: {name: np.asarray(value, np.float32) for name, value in dataset_stats[key].items()}
-            for key in (OBS_STATE, ACTION)}
+    return state_action_stats(dataset_stats, {OBS_STATE: config.state_dim, ACTION: config.action_dim}, "BCConfig",
+                              PolicyError)
 
 
 def resolve_kernels(config: BCConfig, *, compute_dtype: str | None = None, devices=None,

@@ -23,7 +23,7 @@ from jaxact.features import IMAGENET_MEAN, IMAGENET_STD
 
 __all__ = ["NORM_EPS", "NORM_STATS", "NormStatsError", "unit_float_image", "normalize", "unnormalize",
            "imagenet_normalize", "device_stats", "host_stats", "with_norm_stats", "without_norm_stats",
-           "params_dtype", "stats_of"]
+           "params_dtype", "stats_of", "state_action_stats"]
 
 # LeRobot's normaliser epsilon (MEAN_STD: (x - mean) / (std + eps)).
 NORM_EPS = 1e-8
@@ -118,3 +118,17 @@ def stats_of(variables: Mapping[str, Any], key: str, model: str, width: int | No
                 raise NormStatsError(f"norm stats for {key!r} have shape {tuple(np.shape(stats[name]))} ({name}); "
                                      f"{model} expects ({width},)")
     return stats
+
+
+def state_action_stats(dataset_stats: Mapping[str, Mapping[str, Any]], widths: Mapping[str, int], model: str,
+                       error: type[Exception] = NormStatsError) -> dict[str, dict[str, np.ndarray]]:
+    """The dataset statistics (float32) of the features ``widths`` names ({feature key: width}, e.g. the state and
+    the action), each checked to hold ``mean`` and ``std`` of that width; ``error`` names ``model`` otherwise."""
+    for key, width in widths.items():
+        if key not in dataset_stats or "mean" not in dataset_stats[key] or "std" not in dataset_stats[key]:
+            raise error(f"{model} needs norm stats 'mean' and 'std' for {key!r}; got features {sorted(dataset_stats)}")
+        shape = np.shape(dataset_stats[key]["mean"])
+        if shape != (width,):
+            raise error(f"norm stats for {key!r} have shape {shape}; {model} expects ({width},)")
+    return {key: {name: np.asarray(value, np.float32) for name, value in dataset_stats[key].items()}
+            for key in widths}

@@ -39,8 +39,8 @@ import numpy as np
 
 from jaxact.features import ACTION, ACTION_IS_PAD, CAMERA_TOP, CAMERA_WRIST, OBS_STATE, camera_name
 from jaxact.models.kernels import KernelConfig
-from jaxact.models.normalize import (normalize, params_dtype, stats_of, unit_float_image, unnormalize,
-                                     without_norm_stats)
+from jaxact.models.normalize import (normalize, params_dtype, state_action_stats, stats_of, unit_float_image,
+                                     unnormalize, without_norm_stats)
 from jaxact.models.policy import Execution, PolicyError
 
 __all__ = ["MODEL_TYPE", "Config", "SmallCNNConfig", "SmallCNN", "KeypointEncoder", "SpatialSoftmax",
@@ -262,15 +262,8 @@ Config = SmallCNNConfig
 
 def dataset_norm_stats(dataset_stats: Mapping[str, Mapping[str, Any]], config: SmallCNNConfig) -> dict:
     """The statistics the model normalises with: the dataset's state and action statistics (mean/std used)."""
-    for key, width in ((OBS_STATE, config.state_dim), (ACTION, config.action_dim)):
-        if key not in dataset_stats or "mean" not in dataset_stats[key] or "std" not in dataset_stats[key]:
-            raise PolicyError(f"SmallCNN needs norm stats 'mean' and 'std' for {key!r}; got features "
-                              f"{sorted(dataset_stats)}")
-        shape = np.shape(dataset_stats[key]["mean"])
-        if shape != (width,):
-            raise PolicyError(f"norm stats for {key!r} have shape {shape}; SmallCNNConfig expects ({width},)")
-    return {key: {name: np.asarray(value, np.float32) for name, value in dataset_stats[key].items()}
-            for key in (OBS_STATE, ACTION)}
+    return state_action_stats(dataset_stats, {OBS_STATE: config.state_dim, ACTION: config.action_dim},
+                              "SmallCNNConfig", PolicyError)
 
 
 def resolve_kernels(config: SmallCNNConfig, *, compute_dtype: str | None = None, devices=None,
