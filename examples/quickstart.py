@@ -2,7 +2,8 @@
 
     python examples/quickstart.py [--out runs/quickstart] [--episodes 10] [--steps 500] [--eval-episodes 24]
 
-1. collect: the scripted expert's completed episodes in the MJX SO-101 pick-and-place scene, written as a
+1. collect: the scripted expert's completed episodes in the SO-101 pick-and-place scene (C MuJoCo physics on a
+   CPU, MJX on a GPU: ``EnvConfig(physics="auto")``; rendered in JAX), written as a
    LeRobotDataset v3.0 (``jaxact.sim.collect``: cameras top and wrist, 6-D state and action in degrees /
    gripper 0-100, 10 fps);
 2. train: a small ACT (the real ResNet-18 + transformer + CVAE, narrower and shorter-chunked than LeRobot's
@@ -39,7 +40,7 @@ class QuickstartConfig:
     ResNet-18 layer4 map (XLA's CPU convolutions are very slow on maps with a side of 2, as 48x64 or 64x64
     would give). episode_steps: control steps per episode (10 Hz). collect_batch_size: worlds simulated at once
     while collecting: a little above ``episodes``, since the expert fails some scenes and only completed
-    episodes are written (the expert's evaluation uses the same size and so the same compiled rollout).
+    episodes are written.
     val_episodes: demonstrations held out for validation (best checkpoint by val MAE).
     steps / batch_size / lr: ACT updates, samples per update, AdamW learning rate (backbone too).
     chunk_size / n_action_steps: actions predicted per call / executed from each chunk.
@@ -133,10 +134,10 @@ def run_quickstart(config: QuickstartConfig, out_dir: str | Path, *, progress: b
 
     start = time.perf_counter()
     say(f"3/4 evaluating the scripted expert on {config.eval_episodes} held-out episodes (seed {config.eval_seed})")
-    # Same env config, expert and batch size as the collection: the compiled rollout is reused.
+    # The expert reads no images: only its video episodes are rendered.
     expert_result = evaluate(expert, condition="in_distribution", num_episodes=config.eval_episodes,
-                             seed=config.eval_seed, batch_size=config.collect_batch_size, env_config=env_config,
-                             out_dir=out_dir / "eval_expert", num_videos=config.collect_batch_size, verbose=progress)
+                             seed=config.eval_seed, batch_size=config.eval_batch_size, env_config=env_config,
+                             out_dir=out_dir / "eval_expert", num_videos=config.num_videos, verbose=progress)
     times_s["eval_expert"] = time.perf_counter() - start
 
     start = time.perf_counter()

@@ -35,6 +35,8 @@ EXPERT = "expert"
 SUBTASKS = ("pick", "place", "full")
 # jaxact.models.registry.model_types(), spelled out so that building the parser imports no model
 TRAIN_MODELS = ("act", "bc", "small_cnn")
+PHYSICS_HELP = ("physics engine: mujoco (C MuJoCo on the host), mjx (MJX in the jitted program) or auto (mujoco on a "
+                "CPU backend, mjx on a GPU)")
 
 
 # --------------------------------------------------------------------------------------------- parsing helpers
@@ -146,7 +148,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     from jaxact.sim import EnvConfig, collect
 
     env = EnvConfig(control_hz=args.control_hz, episode_steps=args.episode_steps,
-                    top_size_hw=args.top_size or args.image_size, wrist_size_hw=args.wrist_size or args.image_size)
+                    top_size_hw=args.top_size or args.image_size, wrist_size_hw=args.wrist_size or args.image_size,
+                    physics=args.physics)
     summary = collect(args.episodes, args.out_dir, condition=args.condition, seed=args.seed,
                       batch_size=args.batch_size, env_config=env, task=args.task, video_codec=args.codec,
                       keep_failed=args.keep_failed, max_attempts=args.max_attempts, verbose=not args.quiet)
@@ -187,7 +190,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from jaxact.sim import EnvConfig, ScriptedExpert, evaluate
 
     if args.policy == EXPERT:
-        base = EnvConfig(episode_steps=args.episode_steps)
+        base = EnvConfig(episode_steps=args.episode_steps, physics=args.physics)
         if args.control_hz is not None:
             base = dataclasses.replace(base, control_hz=args.control_hz)
         policy = ScriptedExpert(control_hz=base.control_hz)
@@ -201,7 +204,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         policy = load_policy(args.policy)
         # Default: the rate the policy was trained at (its dataset's fps), else the env's default.
         control_hz = args.control_hz if args.control_hz is not None else policy.control_hz
-        base = EnvConfig(episode_steps=args.episode_steps)
+        base = EnvConfig(episode_steps=args.episode_steps, physics=args.physics)
         if control_hz is not None:
             base = dataclasses.replace(base, control_hz=control_hz)
         if args.n_action_steps is not None or args.temporal_ensemble_coeff is not None or args.ema_alpha is not None:
@@ -225,7 +228,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     from jaxact.sim.collect import DEFAULT_TASK
-    from jaxact.sim.env import CONDITIONS, EnvConfig
+    from jaxact.sim.env import CONDITIONS, PHYSICS, EnvConfig
 
     env_defaults = EnvConfig()
     default_size = "x".join(map(str, env_defaults.top_size_hw))
@@ -237,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     collect = commands.add_parser(
         "collect", formatter_class=fmt, help="scripted sim demonstrations -> a LeRobotDataset v3.0 folder",
-        description="Roll the scripted expert out in the MJX SO-101 scene (batched) and write the episodes it "
+        description="Roll the scripted expert out in the SO-101 scene (batched) and write the episodes it "
                     "completed as a new LeRobotDataset v3.0 (cameras observation.images.top/wrist as video, "
                     "observation.state and action in degrees / gripper 0-100, fps = control rate).")
     collect.add_argument("out_dir", type=Path, help="new dataset folder (must not exist)")
@@ -256,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
                          help="control steps per episode (at --control-hz)")
     collect.add_argument("--control-hz", type=float, default=env_defaults.control_hz,
                          help="control and dataset rate in Hz")
+    collect.add_argument("--physics", choices=PHYSICS, default=env_defaults.physics, help=PHYSICS_HELP)
     collect.add_argument("--task", default=DEFAULT_TASK, help="task string stored with every frame")
     collect.add_argument("--codec", default="libsvtav1", choices=("libsvtav1", "h264"), help="video codec")
     collect.add_argument("--keep-failed", action="store_true", help="also write episodes the expert did not complete")
@@ -319,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser(
         "eval", formatter_class=fmt, help="batch sim evaluation of a checkpoint, an exported policy or the expert",
-        description="Evaluate a policy in the MJX SO-101 scene, all worlds of a batch in one jitted rollout: "
+        description="Evaluate a policy in the SO-101 sim, all worlds of a batch in one jitted rollout: "
                     "pick / place / full success rates with Wilson 95% intervals, the per-episode table, and "
                     "with --out summary.json, episodes.csv and mp4s of the first episodes.")
     evaluate.add_argument("policy", help="'expert' (the scripted expert), a training run folder (its policy/ or "
@@ -338,6 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
                           help="evaluate at a --control-hz other than the policy's training rate (refused otherwise)")
     evaluate.add_argument("--image-size", type=parse_size, default=None,
                           help=f"camera HEIGHTxWIDTH pixels (default: ACT's training size, else {default_size})")
+    evaluate.add_argument("--physics", choices=PHYSICS, default=env_defaults.physics, help=PHYSICS_HELP)
     evaluate.add_argument("--n-action-steps", type=int, default=None, help="override the policy's actions per chunk")
     evaluate.add_argument("--temporal-ensemble-coeff", type=float, default=None,
                           help="ACT's temporal ensembling with this coefficient, predicting every step (the paper: "

@@ -254,8 +254,9 @@ class PolicyProtocol(Protocol):
     The pure half: ``program`` (hashable, holds no parameters: what a compiled rollout depends on, so rollouts are
     cached on it and the parameters are passed in) with ``initial_state(batch_size)`` and ``step(params, state,
     obs) -> (action (B, A), state)``, the same two on the policy itself, and ``params`` (what to pass as
-    ``params``). ``uses_privileged_obs``: the policy reads the simulator's ``privileged.*`` truth.
-    ``control_hz``: the rate it runs at (None: any). The object API (``reset`` / ``select_action``, and
+    ``params``). ``uses_privileged_obs``: the policy reads the simulator's ``privileged.*`` truth. An optional
+    ``uses_images = False`` (default True) says it never reads the camera keys, so a rollout renders only the worlds
+    it records video of. ``control_hz``: the rate it runs at (None: any). The object API (``reset`` / ``select_action``, and
     ``predict_chunk`` for chunk policies) keeps the state for you: :class:`PolicyBase` gives it to any policy.
     """
 
@@ -280,6 +281,7 @@ class PolicyBase:
     holds no parameters), ``params`` to None."""
 
     uses_privileged_obs = False
+    uses_images = True
     control_hz: float | None = None
 
     @property

@@ -32,6 +32,7 @@ from jaxact.features import ACTION, CAMERA_TOP, CAMERA_WRIST, OBS_STATE
 from jaxact.sim.env import EnvConfig
 from jaxact.sim.evaluate import WORLD_AXIS, compiled_rollout, episode_keys, padded_batch_size, world_mesh
 from jaxact.sim.expert import ScriptedExpert
+from jaxact.sim.mujoco_physics import resolve_physics
 
 DEFAULT_TASK = "Put the red cube in the bowl"
 ROBOT_TYPE = "so101_follower"
@@ -117,6 +118,7 @@ def collect(num_episodes: int, out_dir: str | os.PathLike, condition: str = "in_
                       f"successes", flush=True)
     return {"root": str(Path(out_dir)), "episodes": written, "attempts": attempts, "expert_successes": successes,
             "condition": condition, "seed": seed, "fps": int(round(fps)), "episode_steps": config.episode_steps,
+            "physics": resolve_physics(config.physics),
             "episode_lengths": lengths, "frames": int(sum(lengths)), "wall_s": time.perf_counter() - start}
 
 

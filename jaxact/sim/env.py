@@ -16,6 +16,14 @@ The action is the goal position of the six servos in LeRobot units (as ``action`
 for ``substeps`` physics steps of 5 ms (10 Hz control: 20 substeps). Non-finite action entries hold the previous
 goal.
 
+Physics (``EnvConfig.physics``): ``"mjx"`` steps MJX's JAX backend inside the jitted program (GPU, TPU);
+``"mujoco"`` steps C MuJoCo on the host through ``jax.pure_callback`` (the same model, integrator and solver
+settings; on a CPU it is about 100x faster than MJX there and compiles in seconds); ``"auto"`` (the default) picks
+``"mujoco"`` on a CPU backend and ``"mjx"`` elsewhere, once, when the env is built (``resolve_physics``). Every
+other part of the env (reset draws, model fields, observations, rendering, success flags) is the same JAX code
+for both. C MuJoCo and MJX differ in their broad phase and solver details, so trajectories agree closely, not
+exactly; every result records the physics it ran on.
+
 Conditions are per-world changes of model fields (``body_pos``, ``cam_pos``/``cam_quat``, ``light_*``,
 ``geom_rgba``) drawn at reset and kept in ``EnvState.model_fields``, so a vmapped ``step`` runs every world on its
 own model. Success signals are latched flags (see ``success_signals``).
@@ -37,8 +45,10 @@ from jaxact.sim._mjx import mjx
 
 from jaxact.features import CAMERA_TOP, CAMERA_WRIST, OBS_STATE
 from jaxact.sim import so101
+from jaxact.sim.mujoco_physics import HostPhysics, MujocoData, resolve_physics
 
 CONDITIONS = ("in_distribution", "position_shift", "lighting", "distractors", "camera_shift")
+PHYSICS = ("auto", "mjx", "mujoco")
 PRIVILEGED_PREFIX = "privileged."
 CUBE_POS = PRIVILEGED_PREFIX + "cube_pos"
 CUBE_QUAT = PRIVILEGED_PREFIX + "cube_quat"
@@ -104,6 +114,7 @@ class EnvConfig:
     top_size_hw, wrist_size_hw: image size (height, width) of each camera.
     render: False gives a physics-only env (no image keys); shadows: hard shadows of the scene light.
     condition: one of CONDITIONS.
+    physics: ``"auto"``, ``"mjx"`` or ``"mujoco"`` (see the module docstring; ``resolve_physics``).
     lighting: the light's per-episode variation in distribution (``LightingRanges``; None: the scene's fixed
     light). It holds under every condition but ``lighting``, which draws from ``LIGHTING_SHIFT`` instead.
 
@@ -118,6 +129,7 @@ class EnvConfig:
     shadows: bool = True
     condition: str = "in_distribution"
     lighting: LightingRanges | None = None
+    physics: str = "auto"
 
     @staticmethod
     def study() -> EnvConfig:
@@ -131,6 +143,8 @@ class EnvConfig:
     def __post_init__(self):
         if self.condition not in CONDITIONS:
             raise ValueError(f"EnvConfig.condition: expected one of {CONDITIONS}, got {self.condition!r}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"EnvConfig.physics: expected one of {PHYSICS}, got {self.physics!r}")
         if not self.control_hz > 0:
             raise ValueError(f"EnvConfig.control_hz: expected a positive rate, got {self.control_hz}")
         substeps = 1.0 / (self.control_hz * so101.TIMESTEP_S)
@@ -158,7 +172,7 @@ class EnvConfig:
 class EnvState:
     """One world. ``model_fields``: this world's randomised model fields (name -> array)."""
 
-    data: mjx.Data
+    data: mjx.Data | MujocoData  # mjx.Data with physics "mjx", MujocoData with "mujoco"
     obs: dict[str, jax.Array]
     picked: jax.Array  # bool (), latched
     placed: jax.Array  # bool (), latched
@@ -203,12 +217,17 @@ def _quat_mul(a, b):
 
 
 class PickPlaceEnv:
-    """SO-101 picks the cube and drops it into the bowl, then returns home. ``reset``/``step`` are pure."""
+    """SO-101 picks the cube and drops it into the bowl, then returns home. ``reset``/``step`` are pure.
+
+    ``physics``: the engine ``config.physics`` resolved to (``"mjx"`` or ``"mujoco"``) when the env was built.
+    """
 
     def __init__(self, config: EnvConfig = EnvConfig()):
         self.config = config
+        self.physics = resolve_physics(config.physics)
         self.mj_model = so101.load_model()
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        self._host_physics = HostPhysics(self.mj_model) if self.physics == "mujoco" else None
         m = self.mj_model
         name = lambda obj, n: mujoco.mj_name2id(m, obj, n)  # noqa: E731
         self.cube_body = name(mujoco.mjtObj.mjOBJ_BODY, "cube")
@@ -340,33 +359,38 @@ class PickPlaceEnv:
         """A new episode: arm at home, cube and bowl placed by the condition. Pure; vmap over ``rng``."""
         k_scene, k_seed, k_next = jax.random.split(rng, 3)
         cube_pose, fields = self.sample_scene(k_scene)
-        m = self.model_for(fields)
         qpos = self.initial_qpos(cube_pose)
-        data = mjx.make_data(m)
-        data = data.replace(qpos=qpos, ctrl=jnp.asarray(so101.HOME_QPOS_RAD))
-        data = mjx.forward(m, data)
+        home_ctrl = jnp.asarray(so101.HOME_QPOS_RAD, jnp.float32)
+        if self._host_physics is not None:
+            data = self._host_physics.initial_data(fields["body_pos"], qpos, home_ctrl)
+        else:
+            m = self.model_for(fields)
+            data = mjx.forward(m, mjx.make_data(m).replace(qpos=qpos, ctrl=home_ctrl))
         seed = jax.random.bits(k_seed, (), jnp.uint32)
-        obs = self._observe(m, data, fields, seed)
+        obs = self._observe(data, fields, seed)
         false = jnp.zeros((), bool)
         return EnvState(data=data, obs=obs, picked=false, placed=false, returned_home=false,
                         step_count=jnp.zeros((), jnp.int32), rng=k_next, model_fields=fields)
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         """Apply one action (6,) in LeRobot units for ``substeps`` physics steps; update obs and flags."""
-        m = self.model_for(state.model_fields)
         goal_rad = so101.lerobot_to_radians(jnp.asarray(action, jnp.float32))
         ctrl = jnp.where(jnp.isfinite(goal_rad), goal_rad, state.data.ctrl)
         ctrl = jnp.clip(ctrl, so101.JOINT_LOWER_RAD, so101.JOINT_UPPER_RAD)
         data = state.data.replace(ctrl=ctrl)
+        if self._host_physics is not None:
+            data = self._host_physics.advance(state.model_fields["body_pos"], data, self.config.substeps)
+        else:
+            m = self.model_for(state.model_fields)
 
-        def substep(d, _):
-            return mjx.step(m, d), None
+            def substep(d, _):
+                return mjx.step(m, d), None
 
-        data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
-        # Positions of bodies, geoms and cameras for the new qpos (mjx.step leaves them one substep behind).
-        data = mjx.kinematics(m, data)
-        data = mjx.camlight(m, data)
-        obs = self._observe(m, data, state.model_fields, state.obs[EPISODE_SEED])
+            data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
+            # Positions of bodies, geoms and cameras for the new qpos (mjx.step leaves them one substep behind).
+            data = mjx.kinematics(m, data)
+            data = mjx.camlight(m, data)
+        obs = self._observe(data, state.model_fields, state.obs[EPISODE_SEED])
         lifted, in_bowl, at_home = self.success_signals(data, obs[BOWL_POS])
         picked = state.picked | lifted
         placed = state.placed | (picked & in_bowl)
@@ -374,7 +398,7 @@ class PickPlaceEnv:
         return state.replace(data=data, obs=obs, picked=picked, placed=placed, returned_home=returned_home,
                              step_count=state.step_count + 1)
 
-    def success_signals(self, data: mjx.Data, bowl_pos: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def success_signals(self, data: mjx.Data | MujocoData, bowl_pos: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Instantaneous (lifted, in_bowl, at_home) booleans of one world.
 
         lifted: the cube's bottom is >= LIFT_HEIGHT_M above the table and its centre within HOLD_DISTANCE_M of
@@ -432,7 +456,7 @@ class PickPlaceEnv:
                 cube_pos[t, w] = d.xpos[self.cube_body]
         return {"picked": flags[0], "placed": flags[1], "returned_home": flags[2], "cube_pos": cube_pos}
 
-    def _observe(self, m: mjx.Model, data: mjx.Data, fields: dict[str, jax.Array], seed: jax.Array):
+    def _observe(self, data: mjx.Data | MujocoData, fields: dict[str, jax.Array], seed: jax.Array):
         q_rad = data.qpos[self.arm_qpos_adr]
         obs = {
             OBS_STATE: so101.radians_to_lerobot(q_rad).astype(jnp.float32),
@@ -445,7 +469,7 @@ class PickPlaceEnv:
             obs.update(self.render_images(data, fields))
         return obs
 
-    def render_images(self, data: mjx.Data, fields: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    def render_images(self, data: mjx.Data | MujocoData, fields: dict[str, jax.Array]) -> dict[str, jax.Array]:
         """Both cameras of one world, uint8 (H, W, 3) under their dataset keys."""
         light = self._render.Light.from_model(self.mj_model, light_dir=fields["light_dir"],
                                               light_diffuse=fields["light_diffuse"],

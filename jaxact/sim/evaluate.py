@@ -48,6 +48,7 @@ from jaxact.files import atomic_write, atomic_write_text
 from jaxact.models.policy import PolicyBase, PolicyProtocol
 from jaxact.sim import so101
 from jaxact.sim.env import BOWL_POS, CUBE_POS, EnvConfig, PickPlaceEnv, policy_observation
+from jaxact.sim.mujoco_physics import resolve_physics
 
 SUBTASKS = ("pick", "place", "full")
 WORLD_AXIS = "worlds"
@@ -79,6 +80,7 @@ class RandomPolicy(PolicyBase):
 
     seed: int = 0
     uses_privileged_obs = False
+    uses_images = False
 
     @property
     def params(self):
@@ -192,6 +194,15 @@ def batched_env(config: EnvConfig):
     return jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
 
 
+@functools.lru_cache(maxsize=8)
+def batched_render(config: EnvConfig):
+    """``render(data, model_fields) -> {camera key: (V, H, W, 3) uint8}`` of ``PickPlaceEnv(config)`` over a batch of
+    worlds, ``jit(vmap(env.render_images))``: the frames a rendering env would observe, for worlds stepped
+    without rendering (a rollout of a policy that reads no images renders only its video worlds)."""
+    env = PickPlaceEnv(config)
+    return jax.jit(jax.vmap(env.render_images))
+
+
 def compiled_rollout(config: EnvConfig, program, batch_size: int, num_steps: int, num_video_worlds: int = 0,
                      mesh: Mesh | None = None):
     """The jitted rollout of one batch, cached per (config, policy program, sizes, mesh) so repeated calls compile
@@ -220,9 +231,13 @@ def _compiled_rollout(config: EnvConfig, program, batch_size: int, num_steps: in
                          f"{mesh.devices.size} devices (evaluate pads batches with padded_batch_size)")
     per_world = NamedSharding(mesh, PartitionSpec(WORLD_AXIS))
     replicated = NamedSharding(mesh, PartitionSpec())
-    batched_reset, batched_step = batched_env(config)
     privileged = bool(getattr(program, "uses_privileged_obs", False))
     camera_keys = [k for k in (CAMERA_TOP, CAMERA_WRIST) if config.render] if num_video_worlds else []
+    # A policy that reads no images steps a physics-only env; only its video worlds are rendered (in record).
+    render_videos_only = config.render and not bool(getattr(program, "uses_images", True))
+    batched_reset, batched_step = batched_env(dataclasses.replace(config, render=False) if render_videos_only
+                                              else config)
+    render_worlds = batched_render(config) if render_videos_only and camera_keys else None
 
     def on_worlds(tree):
         # Leaves indexed by world (leading axis B) stay split over the devices; scalars etc. are left alone.
@@ -234,7 +249,13 @@ def _compiled_rollout(config: EnvConfig, program, batch_size: int, num_steps: in
         return obs if privileged else policy_observation(obs)
 
     def record(state):
-        return {"state": state.obs[OBS_STATE], **{k: state.obs[k][:num_video_worlds] for k in camera_keys}}
+        if render_worlds is not None:
+            first = lambda x: x[:num_video_worlds]  # noqa: E731
+            frames = render_worlds(jax.tree_util.tree_map(first, state.data),
+                                   jax.tree_util.tree_map(first, state.model_fields))
+        else:
+            frames = {k: state.obs[k][:num_video_worlds] for k in camera_keys}
+        return {"state": state.obs[OBS_STATE], **frames}
 
     def rollout(params, keys):
         state = on_worlds(batched_reset(keys))
@@ -375,7 +396,7 @@ def evaluate(policy, condition: str = "in_distribution", num_episodes: int = 50,
     summary = {
         "policy": type(policy).__name__, "condition": condition, "seed": seed, "num_episodes": num_episodes,
         "batch_size": batch_size, "num_devices": num_devices, "worlds_per_batch": worlds, "num_steps": num_steps, "control_hz": config.control_hz,
-        "substeps": config.substeps, "render": config.render, "image_sizes": config.image_sizes,
+        "substeps": config.substeps, "physics": resolve_physics(config.physics), "render": config.render, "image_sizes": config.image_sizes,
         **{s: {"rate": rates[s]["rate"], "ci95": list(rates[s]["ci95"]), "successes": rates[s]["successes"]}
            for s in SUBTASKS},
         **{name: sum(r[name] for r in rows) for name in ("nonfinite_actions", "clipped_actions")},

@@ -20,7 +20,8 @@ opening and a slight sway; minimum-jerk easing. Waypoint times are then per epis
 Privileged observation: the expert reads the simulator truth that ``PickPlaceEnv`` puts in the observation,
 ``privileged.cube_pos`` (3,), ``privileged.cube_quat`` (4,), ``privileged.bowl_pos`` (3,) and
 ``privileged.episode_seed`` (uint32, the source of its noise), plus ``observation.state``. It says so with
-``uses_privileged_obs = True``; ``jaxact.sim.evaluate`` hides those keys from every other policy.
+``uses_privileged_obs = True``; ``jaxact.sim.evaluate`` hides those keys from every other policy. It never looks
+at the cameras (``uses_images = False``): rollouts render only the worlds they keep video of.
 
 Policy interface (``jaxact.models.policy.PolicyProtocol``, as every jaxact policy): ``state =
 expert.initial_state(batch_size)``; ``action, state = expert.step(params, state, obs)`` with batched obs (B, ...)
@@ -346,6 +347,7 @@ class ScriptedExpert(PolicyBase):
     config: ExpertConfig = ExpertConfig()
 
     uses_privileged_obs = True
+    uses_images = False
     params = None
 
     @property

@@ -1,12 +1,14 @@
 """Shared sim test cases. ``jaxact.sim.evaluate`` caches compiled rollouts per (config, policy, sizes), so test
-modules that evaluate the same case compile it once per session (MJX compiles slowly on CPU)."""
+modules that evaluate the same case compile it once per session. The cases run C MuJoCo physics (``"auto"`` on a
+CPU); ``MJX_PHYSICS`` is for the tests of MJX itself (MJX compiles a rollout in a minute or more on a CPU)."""
 
 import functools
 import tempfile
 
 from jaxact.sim import EnvConfig, ScriptedExpert, evaluate
 
-PHYSICS = EnvConfig(render=False)
+PHYSICS = EnvConfig(render=False)  # physics "auto": C MuJoCo on this suite's CPU backend
+MJX_PHYSICS = EnvConfig(render=False, physics="mjx")  # MJX, as on accelerators
 RENDERED = EnvConfig(top_size_hw=(60, 80), wrist_size_hw=(24, 32))
 EXPERT_EPISODES = 2  # one world per device of the test session's 2 host devices (tests/conftest.py)
 
