@@ -44,7 +44,8 @@ def mjx_throughput(worlds: int, render: bool, steps: int, height: int, width: in
                    devices: int = 1):
     """env-steps/s of ``worlds`` vmapped worlds driven by the expert for ``steps`` control steps, the worlds
     split over the first ``devices`` local devices."""
-    config = EnvConfig(render=render, top_size_hw=(height, width), wrist_size_hw=(height, width), shadows=shadows)
+    config = EnvConfig(render=render, top_size_hw=(height, width), wrist_size_hw=(height, width), shadows=shadows,
+                       physics="mjx")
     env = PickPlaceEnv(config)
     expert = ScriptedExpert()
     mesh = world_mesh(devices)
@@ -147,7 +148,7 @@ def act_eval(episodes: int, batch_size: int, height: int, width: int, tiny: bool
     for key in config.image_keys:
         stats[key] = {"mean": np.full((3, 1, 1), 0.45, np.float32), "std": np.full((3, 1, 1), 0.225, np.float32)}
     policy = registry.build_policy("act", config, variables, stats)
-    env_config = EnvConfig(top_size_hw=(height, width), wrist_size_hw=(height, width))
+    env_config = EnvConfig(top_size_hw=(height, width), wrist_size_hw=(height, width), physics="mjx")
     start = time.perf_counter()
     result = evaluate(policy, num_episodes=episodes, batch_size=batch_size, env_config=env_config, devices=devices)
     wall_s = time.perf_counter() - start

@@ -25,7 +25,7 @@ def rollout(settings: tuple[int, int], condition: str, episodes: int, seed: int)
     from jaxact.sim import EnvConfig, PickPlaceEnv, ScriptedExpert, so101
 
     so101.SOLVER_ITERATIONS, so101.SOLVER_LS_ITERATIONS = settings
-    env = PickPlaceEnv(EnvConfig(render=False, condition=condition))
+    env = PickPlaceEnv(EnvConfig(render=False, condition=condition, physics="mjx"))
     assert (int(env.mj_model.opt.iterations), int(env.mj_model.opt.ls_iterations)) == settings
     expert = ScriptedExpert()
 

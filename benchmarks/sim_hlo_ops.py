@@ -64,7 +64,7 @@ def main(argv=None) -> int:
 
     from jaxact.sim import EnvConfig, PickPlaceEnv
 
-    env = PickPlaceEnv(EnvConfig(render=args.render))
+    env = PickPlaceEnv(EnvConfig(render=args.render, physics="mjx"))
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), args.worlds))
     compiled = jax.jit(jax.vmap(env.step)).lower(state, jnp.zeros((args.worlds, 6))).compile()
     levels = loop_levels(compiled.as_text())

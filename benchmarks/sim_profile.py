@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     from jaxact.sim import EnvConfig, PickPlaceEnv, ScriptedExpert
 
     render = not args.no_render
-    env = PickPlaceEnv(EnvConfig(render=render, top_size_hw=(args.height, args.width),
+    env = PickPlaceEnv(EnvConfig(render=render, physics="mjx", top_size_hw=(args.height, args.width),
                                  wrist_size_hw=(args.height, args.width)))
     env.render_images = _scoped(env.render_images, "render_images")
     expert = ScriptedExpert()
