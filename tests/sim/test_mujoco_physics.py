@@ -10,7 +10,7 @@ import pytest
 from jaxact.sim import EnvConfig, PickPlaceEnv, ScriptedExpert, evaluate
 from jaxact.sim.evaluate import batched_env, compiled_rollout, episode_keys, world_mesh
 from jaxact.sim.mujoco_physics import MujocoData, resolve_physics
-from sim_cases import EXPERT_EPISODES, MJX_PHYSICS, PHYSICS, expert_physics_run
+from sim_cases import EXPERT_EPISODES, MJX_PHYSICS, PHYSICS, RENDERED, expert_physics_run, expert_rendered_run
 
 
 def test_auto_physics_is_c_mujoco_on_a_cpu_and_mjx_on_an_accelerator():
@@ -64,20 +64,19 @@ def test_mjx_and_c_mujoco_agree_on_the_experts_episodes_split_over_two_devices()
             assert abs(a[step] - b[step]) <= 3, (step, a, b)
 
 
+@dataclasses.dataclass(frozen=True)
+class _LookingExpert(ScriptedExpert):
+    uses_images = True  # the same policy, declared to read the cameras: every world is rendered in each step
+
+
 def test_a_policy_that_reads_no_images_renders_only_its_video_worlds():
     # The expert reads no images (uses_images = False), so its rollout steps a physics-only env and renders
     # only the worlds it keeps video of; the frames are the ones a rendering env observes.
-    config = EnvConfig(top_size_hw=(24, 32), wrist_size_hw=(12, 16), episode_steps=6)
-
-    @dataclasses.dataclass(frozen=True)
-    class LookingExpert(ScriptedExpert):
-        uses_images = True  # the same policy, declared to read the cameras: every world is rendered in step
-
-    keys = episode_keys(2, np.arange(3))
-    lean = compiled_rollout(config, ScriptedExpert(), 3, 6, 1, world_mesh(1))(None, keys)
-    full = compiled_rollout(config, LookingExpert(), 3, 6, 1, world_mesh(1))(None, keys)
-    np.testing.assert_array_equal(np.asarray(lean["state"]), np.asarray(full["state"]))
-    for key, frames in full["frames"].items():
-        assert lean["frames"][key].shape == frames.shape == (7, 1, *frames.shape[2:])
-        different = np.abs(np.asarray(lean["frames"][key], int) - np.asarray(frames, int)) > 1
+    lean = expert_rendered_run()
+    full = evaluate(_LookingExpert(), num_episodes=2, seed=0, batch_size=2, env_config=RENDERED, num_videos=2)
+    assert lean.episodes == full.episodes
+    assert set(lean.frames) == set(full.frames) == {"observation.images.top", "observation.images.wrist"}
+    for key, frames in full.frames.items():
+        assert lean.frames[key].shape == frames.shape == (2, RENDERED.episode_steps + 1, *frames.shape[2:])
+        different = np.abs(lean.frames[key].astype(int) - frames.astype(int)) > 1
         assert different.mean() <= 0.002, key  # as the renderer's golden test bounds jit-to-jit differences
