@@ -16,6 +16,8 @@ a world count that is not a multiple of N is reported as an error line.
 
     python benchmarks/sim.py                                   # the default sweep
     python benchmarks/sim.py --devices 8 --worlds 1024 4096    # worlds split over 8 GPUs of one host
+    python benchmarks/sim.py --worlds 12 --steps 20 --height 72 --width 96 --cpu-steps 200 \
+        --env-physics mjx mujoco                               # a CPU: MJX vs the C MuJoCo host physics
     python benchmarks/sim.py --worlds 2 --steps 4 --cpu-steps 20 --height 32 --width 32 --act-episodes 2 \
         --act-batch 2 --act-tiny                                # a CPU smoke run
 """
@@ -41,11 +43,12 @@ def _line(record: dict) -> None:
 
 
 def mjx_throughput(worlds: int, render: bool, steps: int, height: int, width: int, shadows: bool,
-                   devices: int = 1):
+                   devices: int = 1, physics: str = "mjx"):
     """env-steps/s of ``worlds`` vmapped worlds driven by the expert for ``steps`` control steps, the worlds
-    split over the first ``devices`` local devices."""
+    split over the first ``devices`` local devices; ``physics`` "mjx", or "mujoco" (the env's C MuJoCo host
+    physics inside the same jitted rollout: backend ``mujoco_host``)."""
     config = EnvConfig(render=render, top_size_hw=(height, width), wrist_size_hw=(height, width), shadows=shadows,
-                       physics="mjx")
+                       physics=physics)
     env = PickPlaceEnv(config)
     expert = ScriptedExpert()
     mesh = world_mesh(devices)
@@ -83,7 +86,7 @@ def mjx_throughput(worlds: int, render: bool, steps: int, height: int, width: in
     checksum, actions, start_qpos = jax.block_until_ready(run(keys))
     wall_s = time.perf_counter() - start
     env_steps_per_s = worlds * steps / wall_s
-    record = {"benchmark": "sim", "backend": "mjx", "worlds": worlds, "render": render, "steps": steps,
+    record = {"benchmark": "sim", "backend": "mjx" if physics == "mjx" else "mujoco_host", "worlds": worlds, "render": render, "steps": steps,
               "substeps": config.substeps, "image_hw": [height, width] if render else None, "shadows": shadows,
               "env_steps_per_s": env_steps_per_s, "physics_steps_per_s": env_steps_per_s * config.substeps,
               "wall_s": wall_s, "compile_and_first_run_s": compile_s, "finite": bool(np.isfinite(checksum)),
@@ -178,6 +181,9 @@ def main(argv=None):
                         help="override so101.SOLVER_ITERATIONS (a same-run A/B; check physics with sim_fidelity.py)")
     parser.add_argument("--solver-ls-iterations", type=int, default=None,
                         help="override so101.SOLVER_LS_ITERATIONS for MJX and the CPU baseline alike (A/B runs)")
+    parser.add_argument("--env-physics", nargs="+", choices=("mjx", "mujoco"), default=["mjx"],
+                        help="the env's physics for the jitted rollouts: mjx, and/or mujoco (C MuJoCo on the host "
+                             "through jax.pure_callback, backend mujoco_host)")
     parser.add_argument("--devices", type=int, default=1,
                         help="split the worlds over the first N local devices (worlds must be multiples of N)")
     args = parser.parse_args(argv)
@@ -196,31 +202,38 @@ def main(argv=None):
         _line(act_eval(args.act_episodes, args.act_batch, args.height, args.width, args.act_tiny, args.devices))
         return
     best = {False: 0.0, True: 0.0}
+    best_host = {}
     replay = None
     mjx_modes = [False] if args.physics_only else [True] if args.render_only else [True, False]
-    for render in mjx_modes:  # rendered first: the headline figure
-        for worlds in args.worlds:
-            try:
-                record, world0 = mjx_throughput(worlds, render, args.steps, args.height, args.width,
-                                                not args.no_shadows, args.devices)
-            except Exception as err:  # e.g. out of device memory at the largest sizes: report and go on
-                _line({"benchmark": "sim", "backend": "mjx", "worlds": worlds, "render": render,
-                       "error": f"{type(err).__name__}: {str(err)[:300]}"})
-                continue
-            _line(record)
-            best[render] = max(best[render], record["env_steps_per_s"])
-            replay = world0 if replay is None else replay
+    for physics in args.env_physics:
+        for render in mjx_modes:  # rendered first: the headline figure
+            for worlds in args.worlds:
+                backend = "mjx" if physics == "mjx" else "mujoco_host"
+                try:
+                    record, world0 = mjx_throughput(worlds, render, args.steps, args.height, args.width,
+                                                    not args.no_shadows, args.devices, physics)
+                except Exception as err:  # e.g. out of device memory at the largest sizes: report and go on
+                    _line({"benchmark": "sim", "backend": backend, "worlds": worlds, "render": render,
+                           "error": f"{type(err).__name__}: {str(err)[:300]}"})
+                    continue
+                _line(record)
+                if physics == "mjx":
+                    best[render] = max(best[render], record["env_steps_per_s"])
+                else:
+                    best_host[render] = max(best_host.get(render, 0.0), record["env_steps_per_s"])
+                replay = world0 if replay is None else replay
     if replay is None:
-        raise SystemExit("benchmarks/sim.py: every MJX configuration failed; see the error lines above")
+        raise SystemExit("benchmarks/sim.py: every rollout configuration failed; see the error lines above")
     cpu = {}
     for render in ([False] if args.physics_only else [False, True]):
         cpu[render] = cpu_throughput(replay, render, args.height, args.width, args.cpu_steps)
         _line(cpu[render])
-    summary = {"benchmark": "sim_summary", "cpu_physics": cpu[False]["env_steps_per_s"]}
-    if False in mjx_modes:
+    summary = {"benchmark": "sim_summary", "cpu_physics": cpu[False]["env_steps_per_s"],
+               **{f"best_mujoco_host_{'render' if r else 'physics'}": v for r, v in best_host.items()}}
+    if False in mjx_modes and "mjx" in args.env_physics:
         summary["best_mjx_physics"] = best[False]
         summary["speedup_physics"] = best[False] / cpu[False]["env_steps_per_s"]
-    if not args.physics_only:
+    if not args.physics_only and "mjx" in args.env_physics:
         summary["best_mjx_render"] = best[True]
         if "env_steps_per_s" in cpu[True]:
             summary["cpu_render"] = cpu[True]["env_steps_per_s"]
