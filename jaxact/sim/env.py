@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import types
+import warnings
 from typing import Any
 
 import jax
@@ -228,6 +229,10 @@ class PickPlaceEnv:
         self.mj_model = so101.load_model()
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         self._host_physics = HostPhysics(self.mj_model) if self.physics == "mujoco" else None
+        if self.physics == "mujoco" and jax.default_backend() != "cpu":
+            warnings.warn(f"EnvConfig(physics='mujoco') on the {jax.default_backend()} backend steps C MuJoCo on "
+                          "the host: every control step copies the worlds' state from the device and back; "
+                          "physics='auto' or 'mjx' keeps it on the device", stacklevel=2)
         m = self.mj_model
         name = lambda obj, n: mujoco.mj_name2id(m, obj, n)  # noqa: E731
         self.cube_body = name(mujoco.mjtObj.mjOBJ_BODY, "cube")

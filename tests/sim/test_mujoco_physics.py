@@ -23,6 +23,13 @@ def test_auto_physics_is_c_mujoco_on_a_cpu_and_mjx_on_an_accelerator():
         EnvConfig(physics="bullet")
 
 
+def test_host_physics_on_an_accelerator_backend_warns_of_the_round_trips(monkeypatch):
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert PickPlaceEnv(PHYSICS).physics == "mjx"  # auto keeps the state on the device
+    with pytest.warns(UserWarning, match=r"physics='mujoco'\) on the gpu backend steps C MuJoCo on the host"):
+        assert PickPlaceEnv(dataclasses.replace(PHYSICS, physics="mujoco")).physics == "mujoco"
+
+
 def _rollout(config, keys):
     rollout = compiled_rollout(config, ScriptedExpert(), len(keys), config.episode_steps, 0, world_mesh(1))
     return jax.device_get(rollout(None, keys))
