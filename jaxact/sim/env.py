@@ -18,7 +18,7 @@ goal.
 
 Physics (``EnvConfig.physics``): ``"mjx"`` steps MJX's JAX backend inside the jitted program (GPU, TPU);
 ``"mujoco"`` steps C MuJoCo on the host through ``jax.pure_callback`` (the same model, integrator and solver
-settings; on a CPU it is about 100x faster than MJX there and compiles in seconds); ``"auto"`` (the default) picks
+settings; on a CPU it steps far faster than MJX there and compiles in seconds); ``"auto"`` (the default) picks
 ``"mujoco"`` on a CPU backend and ``"mjx"`` elsewhere, once, when the env is built (``resolve_physics``). Every
 other part of the env (reset draws, model fields, observations, rendering, success flags) is the same JAX code
 for both. C MuJoCo and MJX differ in their broad phase and solver details, so trajectories agree closely, not

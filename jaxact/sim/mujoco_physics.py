@@ -9,8 +9,9 @@ and ``mj_kinematics`` + ``mj_camlight``, and returns the new state. So a rollout
 inputs, as with MJX, and one program serves every world; the state is rounded to float32 between control
 steps (MJX computes in float32 throughout).
 
-On a CPU backend the callback costs no device transfer and C MuJoCo steps a world about 100x faster than MJX's
-JAX backend there, and a rollout program without MJX compiles in seconds. On a GPU every control step would
+On a CPU backend the callback costs no device transfer; on a 2-core CPU a physics-only rollout ran 78x MJX's
+rate (11x with both cameras rendered, which then dominates), and a rollout program without MJX compiles in
+seconds (docs/benchmarks.md). On a GPU every control step would
 be a device -> host -> device round trip: use ``"mjx"`` there (``"auto"`` does).
 """
 
