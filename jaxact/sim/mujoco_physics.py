@@ -10,8 +10,8 @@ inputs, as with MJX, and one program serves every world; the state is rounded to
 steps (MJX computes in float32 throughout).
 
 On a CPU backend the callback costs no device transfer; on a 2-core CPU a physics-only rollout ran 78x MJX's
-rate (11x with both cameras rendered, which then dominates), and a rollout program without MJX compiles in
-seconds (docs/benchmarks.md). On a GPU every control step would
+rate (a rendered evaluation batch about 4x, the renderer then dominating), and a rollout program without MJX
+compiles in seconds (docs/benchmarks.md). On a GPU every control step would
 be a device -> host -> device round trip: use ``"mjx"`` there (``"auto"`` does).
 """
 
