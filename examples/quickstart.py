@@ -151,6 +151,7 @@ def run_quickstart(config: QuickstartConfig, out_dir: str | Path, *, progress: b
     results = {"scripted expert": expert_result, "ACT (quickstart)": act_result}
     report = {
         "what": "jaxact quickstart smoke run (in distribution, CPU-sized; not the study's reproduction)",
+        "physics": act_result.summary["physics"],
         "config": dataclasses.asdict(config),
         "dataset": {"root": str(out_dir / "dataset"), **{k: v for k, v in collected.items() if k != "root"}},
         "train": {
@@ -188,7 +189,7 @@ def print_report(report: dict[str, Any]) -> None:
     times = report["times_s"]
     print()
     print("jaxact quickstart: in-distribution success over "
-          f"{report['config']['eval_episodes']} held-out episodes (smoke run)")
+          f"{report['config']['eval_episodes']} held-out episodes (smoke run, {report['physics']} physics)")
     print(report["table"])
     print()
     loss = (f"train loss {train['first_train_loss']:.3f} -> {train['last_train_loss']:.3f}"

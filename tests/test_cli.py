@@ -91,6 +91,7 @@ def test_quickstart_pipeline_writes_dataset_training_run_evaluations_and_video(q
     quickstart.print_report(report)
     printed = capsys.readouterr().out
     assert "scripted expert" in printed and "ACT (quickstart)" in printed and "(95% CI)" in printed
+    assert report["physics"] == saved["physics"] == "mujoco" and "mujoco physics" in printed  # auto, on a CPU
     assert report["files"]["act_videos"][0] in printed
 
 
