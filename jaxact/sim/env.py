@@ -228,7 +228,7 @@ class PickPlaceEnv:
         self.physics = resolve_physics(config.physics)
         self.mj_model = so101.load_model()
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
-        self._host_physics = HostPhysics(self.mj_model) if self.physics == "mujoco" else None
+        self._engine = HostPhysics(self.mj_model) if self.physics == "mujoco" else _MjxPhysics(self)
         if self.physics == "mujoco" and jax.default_backend() != "cpu":
             warnings.warn(f"EnvConfig(physics='mujoco') on the {jax.default_backend()} backend steps C MuJoCo on "
                           "the host: every control step copies the worlds' state from the device and back; "
@@ -365,12 +365,7 @@ class PickPlaceEnv:
         k_scene, k_seed, k_next = jax.random.split(rng, 3)
         cube_pose, fields = self.sample_scene(k_scene)
         qpos = self.initial_qpos(cube_pose)
-        home_ctrl = jnp.asarray(so101.HOME_QPOS_RAD, jnp.float32)
-        if self._host_physics is not None:
-            data = self._host_physics.initial_data(fields["body_pos"], qpos, home_ctrl)
-        else:
-            m = self.model_for(fields)
-            data = mjx.forward(m, mjx.make_data(m).replace(qpos=qpos, ctrl=home_ctrl))
+        data = self._engine.initial_data(fields, qpos, jnp.asarray(so101.HOME_QPOS_RAD, jnp.float32))
         seed = jax.random.bits(k_seed, (), jnp.uint32)
         obs = self._observe(data, fields, seed)
         false = jnp.zeros((), bool)
@@ -382,19 +377,7 @@ class PickPlaceEnv:
         goal_rad = so101.lerobot_to_radians(jnp.asarray(action, jnp.float32))
         ctrl = jnp.where(jnp.isfinite(goal_rad), goal_rad, state.data.ctrl)
         ctrl = jnp.clip(ctrl, so101.JOINT_LOWER_RAD, so101.JOINT_UPPER_RAD)
-        data = state.data.replace(ctrl=ctrl)
-        if self._host_physics is not None:
-            data = self._host_physics.advance(state.model_fields["body_pos"], data, self.config.substeps)
-        else:
-            m = self.model_for(state.model_fields)
-
-            def substep(d, _):
-                return mjx.step(m, d), None
-
-            data, _ = jax.lax.scan(substep, data, None, length=self.config.substeps)
-            # Positions of bodies, geoms and cameras for the new qpos (mjx.step leaves them one substep behind).
-            data = mjx.kinematics(m, data)
-            data = mjx.camlight(m, data)
+        data = self._engine.advance(state.model_fields, state.data.replace(ctrl=ctrl), self.config.substeps)
         obs = self._observe(data, state.model_fields, state.obs[EPISODE_SEED])
         lifted, in_bowl, at_home = self.success_signals(data, obs[BOWL_POS])
         picked = state.picked | lifted
@@ -403,7 +386,8 @@ class PickPlaceEnv:
         return state.replace(data=data, obs=obs, picked=picked, placed=placed, returned_home=returned_home,
                              step_count=state.step_count + 1)
 
-    def success_signals(self, data: mjx.Data | MujocoData, bowl_pos: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def success_signals(self, data: mjx.Data | MujocoData,
+                        bowl_pos: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Instantaneous (lifted, in_bowl, at_home) booleans of one world.
 
         lifted: the cube's bottom is >= LIFT_HEIGHT_M above the table and its centre within HOLD_DISTANCE_M of
@@ -488,6 +472,23 @@ class PickPlaceEnv:
                 fovy_deg=float(self.mj_model.cam_fovy[cid]), height=height, width=width, light=light,
                 geom_rgba=fields["geom_rgba"], shadows=self.config.shadows)
         return images
+
+
+class _MjxPhysics:
+    """MJX's JAX backend behind the same two calls as ``HostPhysics``: one world's data from its model fields."""
+
+    def __init__(self, env: PickPlaceEnv):
+        self._env = env
+
+    def initial_data(self, model_fields, qpos, ctrl) -> mjx.Data:
+        m = self._env.model_for(model_fields)
+        return mjx.forward(m, mjx.make_data(m).replace(qpos=qpos, ctrl=ctrl))
+
+    def advance(self, model_fields, data: mjx.Data, num_steps: int) -> mjx.Data:
+        m = self._env.model_for(model_fields)
+        data, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), data, None, length=num_steps)
+        # Positions of bodies, geoms and cameras for the new qpos (mjx.step leaves them one substep behind).
+        return mjx.camlight(m, mjx.kinematics(m, data))
 
 
 def policy_observation(obs: dict[str, Any]) -> dict[str, Any]:

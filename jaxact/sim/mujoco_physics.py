@@ -67,18 +67,20 @@ class HostPhysics:
                         "xquat": (m.nbody, 4), "site_xpos": (m.nsite, 3), "geom_xpos": (m.ngeom, 3),
                         "geom_xmat": (m.ngeom, 3, 3), "cam_xpos": (m.ncam, 3), "cam_xmat": (m.ncam, 3, 3)}
 
-    def initial_data(self, body_pos: jax.Array, qpos: jax.Array, ctrl: jax.Array) -> MujocoData:
-        """A world at rest at ``qpos`` (nq,) with servo goals ``ctrl`` (nu,) and bodies at ``body_pos`` (nbody, 3)."""
+    def initial_data(self, model_fields: dict[str, jax.Array], qpos: jax.Array, ctrl: jax.Array) -> MujocoData:
+        """A world at rest at ``qpos`` (nq,) with servo goals ``ctrl`` (nu,), its bodies at
+        ``model_fields["body_pos"]`` (nbody, 3) (the other fields are visual)."""
         zeros = jnp.zeros((self._model.nv,), jnp.float32)
-        return self.advance(body_pos, MujocoData(qpos=qpos, qvel=zeros, qacc_warmstart=zeros, ctrl=ctrl,
+        return self.advance(model_fields, MujocoData(qpos=qpos, qvel=zeros, qacc_warmstart=zeros, ctrl=ctrl,
                                                  **self._placeholders()), num_steps=0)
 
-    def advance(self, body_pos: jax.Array, data: MujocoData, num_steps: int) -> MujocoData:
+    def advance(self, model_fields: dict[str, jax.Array], data: MujocoData, num_steps: int) -> MujocoData:
         """``num_steps`` ``mj_step``\\s of one world (vmap for a batch) from ``data`` with its ``ctrl`` held."""
         shapes = {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in self._shapes.items()}
         state = [jnp.asarray(getattr(data, k), jnp.float32) for k in _STATE_IN]
         out = jax.pure_callback(lambda *args: self._host_advance(int(num_steps), *args), shapes,
-                                jnp.asarray(body_pos, jnp.float32), *state, vmap_method="broadcast_all")
+                                jnp.asarray(model_fields["body_pos"], jnp.float32), *state,
+                                vmap_method="broadcast_all")
         return MujocoData(ctrl=state[3], **out)
 
     def _placeholders(self) -> dict[str, jax.Array]:
